@@ -5,8 +5,10 @@ torque + limit cost of a batch of perturbed PUMA rollouts, paper scenario, 20 %
 uncertainty, gains (51) in log space). For each horizon: the forward loss and its
 reverse-mode gradient (``jax.value_and_grad``) with the RK4 step under
 ``jax.checkpoint`` (as the tuner runs it) and, with ``--no-checkpoint-too``, without.
-Each program is lowered and compiled first (timed apart), then run best of
-``--repeats`` with ``block_until_ready``. Memory is XLA's own estimate of the
+Unless ``--no-forward``, also the forward-mode gradient (:func:`jaxrobust.tune.value_and_grad`
+with ``mode="forward"``: one ``jvp`` per tuned log-gain, all carried through the
+rollout together). Each program is lowered and compiled first (timed apart), then run
+best of ``--repeats`` with ``block_until_ready``. Memory is XLA's own estimate of the
 program's temporaries (``compiled.memory_analysis().temp_size_in_bytes``), not RSS.
 
     python benchmarks/gradients.py                                  # batch 8, 0.25/0.5/1 s
@@ -54,7 +56,7 @@ def _program(fn, args):
     return compiled, t1 - t0, t2 - t1, temp
 
 
-def measure(horizon, batch, dt, repeats, checkpoint_variants):
+def measure(horizon, batch, dt, repeats, variants):
     scn = S.load(overrides={"simulation": {"duration": horizon, "dt": dt}})
     spec = perturb.Spec(uncertainty=0.2)
     mask = tune.masks(scn.gains)
@@ -68,15 +70,14 @@ def measure(horizon, batch, dt, repeats, checkpoint_variants):
     rows.append({"horizon_s": horizon, "batch": batch, "program": "forward", "lower_s": lo,
                  "compile_s": co, "run_s": t_fwd, "temp_MB": temp / 2**20,
                  "loss": float(value)})
-    for ckpt in checkpoint_variants:
+    names = {("reverse", True): "grad, checkpoint", ("reverse", False): "grad, no checkpoint",
+             ("forward", False): "grad, forward mode"}
+    for mode, ckpt in variants:
         cfg = dataclasses.replace(scn.rollout, traces="none", checkpoint=ckpt)
         loss = tune.loss_function(scn, scn.gains, mask, tune.Objective(), cfg)
-        grad = jax.value_and_grad(lambda p_, b_, loss=loss: loss(p_, b_)[0])
-        g, lo, co, temp = _program(grad, (p, b))
-        t_g, (val, gr) = _time(g, p, b, repeats=repeats)
-        gr = jax.tree_util.tree_map(lambda a, m: a * m, gr, mask)
-        rows.append({"horizon_s": horizon, "batch": batch,
-                     "program": "grad, checkpoint" if ckpt else "grad, no checkpoint",
+        g, lo, co, temp = _program(tune.value_and_grad(loss, mask, mode), (p, b))
+        t_g, ((val, _), gr) = _time(g, p, b, repeats=repeats)
+        rows.append({"horizon_s": horizon, "batch": batch, "program": names[mode, ckpt],
                      "lower_s": lo, "compile_s": co, "run_s": t_g, "temp_MB": temp / 2**20,
                      "loss": float(val), "grad_over_forward": t_g / t_fwd,
                      "grad_norm": float(optax.tree.norm(gr)),
@@ -93,9 +94,15 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--no-checkpoint-too", action="store_true",
                     help="also the gradient without jax.checkpoint (memory grows with T)")
+    ap.add_argument("--no-forward", action="store_true",
+                    help="skip the forward-mode gradient (tune.value_and_grad(mode='forward'))")
     ap.add_argument("--out", default="benchmarks/results/gradients.json")
     args = ap.parse_args()
-    variants = (True, False) if args.no_checkpoint_too else (True,)
+    variants = [("reverse", True)]
+    if args.no_checkpoint_too:
+        variants.append(("reverse", False))
+    if not args.no_forward:
+        variants.append(("forward", False))
     rows = []
     for h in (float(x) for x in args.horizons.split(",")):
         rows += measure(h, args.batch, args.dt, args.repeats, variants)

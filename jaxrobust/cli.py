@@ -64,6 +64,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--lr", type=float, default=0.05,
                    help="Adam learning rate in log-gain space (default 0.05; Adam moves each "
                         "log-gain by about lr per iteration, so iterations x lr bounds the change)")
+    s.add_argument("--gradient", choices=("reverse", "forward"), default="reverse",
+                   help="reverse mode with jax.checkpoint (default) or forward-mode "
+                        "sensitivities (constant memory; slower here, see benchmarks/RESULTS.md)")
+    s.add_argument("--no-grad-diagnostic", action="store_true",
+                   help="skip the gradient-norm-vs-horizon diagnostic (one more compile)")
     s.add_argument("--no-progress", action="store_true")
     return p
 
@@ -207,8 +212,17 @@ COMMANDS = {"simulate": cmd_simulate, "selfmotion": cmd_selfmotion,
             "montecarlo": cmd_montecarlo, "tune": cmd_tune}
 
 
+# XLA:CPU's older loop emitters compile the closed loop 1.5-2x faster here and run it as
+# fast or faster (benchmarks/RESULTS.md); XLA reads the flag when the CPU backend starts,
+# so it is set before anything runs. A user's own XLA_FLAGS setting of it wins.
+FAST_XLA_FLAG = "--xla_cpu_use_fusion_emitters=false"
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    import os
+    if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + FAST_XLA_FLAG).strip()
     import jax
     jax.config.update("jax_enable_x64", not getattr(args, "float32", False))
     from jaxrobust.scenario import ConfigError

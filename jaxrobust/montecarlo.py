@@ -327,7 +327,8 @@ def analyse(scn: S.Scenario, data: dict, cfg: ro.RolloutConfig, spec_p: float = 
 
     metric_names = ["e_p_rms", "e_p_max", "e_eps_rms", "e_eps_max", "one_minus_eta_max",
                     "e_N_rms", "z_sup", "tau_peak", "tau_excess", "manipulability_min",
-                    "joint_margin_min", "assumption_frac", "assumption_ratio_max"]
+                    "manipulability_final", "joint_margin_min", "joint_margin_final",
+                    "assumption_frac", "assumption_ratio_max"]
     summary = {
         "samples": N,
         "status_counts": {name: int(((status & bit) != 0).sum())
@@ -446,6 +447,17 @@ def worst_sample_traces(scn, spec, seed, index: int) -> dict:
     return {k: np.asarray(x) for k, x in res.traces.items()}
 
 
+def envelope_series(scn, data: dict, cfg: ro.RolloutConfig):
+    """``(t, {name: (n_ok, n_t)})``: the decimated error traces of the samples that did
+    not stop, for :func:`jaxrobust.plots.envelopes`."""
+    t = np.arange(cfg.n_trace) * cfg.trace_every * cfg.dt
+    ok = (data["status"] & cfg.stop_mask) == 0
+    series = {r"$\|e_p\|$ [m]": data["trace_e_p"][ok], r"$\|z_q\|$": data["trace_z"][ok]}
+    if scn.controller.m == 6:
+        series[r"$\|e_\varepsilon\|$"] = data["trace_e_eps"][ok]
+    return t, series
+
+
 def write_report(out, scn, spec, data, summary, per, cfg, timing, seed,
                  worst_traces: bool = True) -> list:
     """``samples.npz``, ``samples.csv``, ``summary.json``, figures and ``report.md``.
@@ -459,14 +471,11 @@ def write_report(out, scn, spec, data, summary, per, cfg, timing, seed,
     npz = {k: v for k, v in data.items() if not k.startswith("trace_")}
     npz.update({k: v for k, v in per.items()})
     io.write_npz(out / "samples.npz", npz)
-    t = np.arange(cfg.n_trace) * cfg.trace_every * cfg.dt
+    t, series = envelope_series(scn, data, cfg)
     io.write_npz(out / "envelopes.npz", {"t": t, "e_p": data["trace_e_p"],
                                          "e_eps": data["trace_e_eps"], "z": data["trace_z"]})
     ok = (data["status"] & cfg.stop_mask) == 0
     figs = {}
-    series = {r"$\|e_p\|$ [m]": data["trace_e_p"][ok], r"$\|z_q\|$": data["trace_z"][ok]}
-    if scn.controller.m == 6:
-        series[r"$\|e_\varepsilon\|$"] = data["trace_e_eps"][ok]
     if ok.any():
         figs["envelopes"] = plots.envelopes(t, series, out / "envelopes.png",
                                             title=f"Error envelopes over {ok.sum()} samples")

@@ -221,8 +221,10 @@ class Metrics(NamedTuple):
     tracking_cost_o: jax.Array
     torque_cost: jax.Array  # int ||tau||^2 dt
     manipulability_min: jax.Array
+    manipulability_final: jax.Array  # at the last trace point
     sigma_min: jax.Array
     joint_margin_min: jax.Array  # rad
+    joint_margin_final: jax.Array  # rad, at the end
     e_eta_min: jax.Array
     assumption_frac: jax.Array  # fraction of steps where (29) held
     assumption_ratio_max: jax.Array  # max ||W theta~ + xi_rq|| / rho_q
@@ -399,8 +401,11 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
         # metrics stay finite and the status says why. The last good state still counts.
         acc = jax.tree_util.tree_map(lambda a, b: jnp.where(running & jnp.isfinite(a), a, b),
                                      acc, state[2])
+        # cost_*: the running integrals of the metrics' tracking_cost, tracking_cost_o and
+        # torque_cost over [0, t + dt] (the tuner's gradient-vs-horizon diagnostic).
         row = dict(t=t, e_p=e_p_n, e_eps=e_eps_n, one_minus_eta=one_m_eta, z=z_n,
-                   r_q=la.safe_norm(c1.r_q), e_N=e_N_n, tau_max=tau_abs, ratio29=ratio)
+                   r_q=la.safe_norm(c1.r_q), e_N=e_N_n, tau_max=tau_abs, ratio29=ratio,
+                   cost_p=acc["cost_p"], cost_o=acc["cost_o"], cost_tau=acc["cost_tau"])
         if cfg.traces == "full":
             row.update(q=q, qd=qd, tau=c1.tau, e_p_vec=c1.e_p, e_phi_vec=c1.e_phi,
                        V=ctl.lyapunov(model, ctrl, q, c1.r_q, c1.e_p, c1.e_phi))
@@ -466,8 +471,10 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
         V0=ctl.lyapunov(model, ctrl, q0, r_q_c0, e_p_c0, e_phi_c0), phi0=phi0,
         tau_peak=acc["tau_peak"], tau_excess=acc["tau_excess"],
         tracking_cost=acc["cost_p"], tracking_cost_o=acc["cost_o"], torque_cost=acc["cost_tau"],
-        manipulability_min=jnp.min(manip), sigma_min=jnp.min(sig),
-        joint_margin_min=acc["margin"], e_eta_min=acc["e_eta_min"],
+        manipulability_min=jnp.min(manip), manipulability_final=manip[-1],
+        sigma_min=jnp.min(sig), joint_margin_min=acc["margin"],
+        joint_margin_final=subtasks.joint_limit_margin(plant, state[0][0]),
+        e_eta_min=acc["e_eta_min"],
         assumption_frac=acc["a_held"] / cfg.n_steps, assumption_ratio_max=acc["a_ratio"],
         t_fail=t_fail,
     )

@@ -63,6 +63,8 @@ def run_sweep(name: str, points: list[dict], *, samples: int = 32, seed: int = 0
             "tau_peak_max": q["tau_peak"]["max"],
             "manipulability_min_p50": q["manipulability_min"]["p50"],
             "joint_margin_min_p50": q["joint_margin_min"]["p50"],
+            "manipulability_final_p50": q["manipulability_final"]["p50"],
+            "joint_margin_final_p50": q["joint_margin_final"]["p50"],
             "diverged": summary["diverged"], "stopped": summary["stopped"],
             "compile_s": timing["compile_s"], "run_s": timing["run_s"],
         })

@@ -40,6 +40,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import NamedTuple
 
@@ -119,12 +120,18 @@ def to_gains(p: Params, base: ctl.Gains, mask: Params) -> ctl.Gains:
     return ctl.Gains(**vals)
 
 
+def integral_cost(cost_p, cost_o, cost_tau, horizon, obj: Objective, n: int):
+    """The integral part of ``J_i`` over ``[0, horizon]`` from the rollout's running
+    integrals ``int ||e_p||^2 dt``, ``int ||e_eps||^2 dt`` and ``int ||tau||^2 dt``."""
+    track = (cost_p / obj.s_p**2 + cost_o / obj.s_o**2) / horizon
+    return track + obj.w_tau * cost_tau / (horizon * n * obj.tau_scale**2)
+
+
 def sample_costs(m: ro.Metrics, status, obj: Objective, duration: float, n: int):
     """``J_i`` of one sample from its rollout metrics."""
-    track = (m.tracking_cost / obj.s_p**2 + m.tracking_cost_o / obj.s_o**2) / duration
-    torque = obj.w_tau * m.torque_cost / (duration * n * obj.tau_scale**2)
     limit = obj.w_lim * (m.tau_excess / obj.tau_scale) ** 2
-    J = track + torque + limit + obj.w_ub * m.z_sup**2
+    J = (integral_cost(m.tracking_cost, m.tracking_cost_o, m.torque_cost, duration, obj, n)
+         + limit + obj.w_ub * m.z_sup**2)
     # A stopped (diverged, limit-crossing, singular) sample costs a large constant.
     return jnp.where((status & (ro.NONFINITE | ro.JOINT_LIMIT | ro.SINGULAR)) != 0, 1e6, J)
 
@@ -191,6 +198,122 @@ def loss_function(scn: S.Scenario, base: ctl.Gains, mask: Params, obj: Objective
     return loss
 
 
+GRADIENT_MODES = ("forward", "reverse")
+
+
+def value_and_grad(loss, mask: Params, mode: str = "forward"):
+    """``(p, batch) -> ((loss, aux), grad)`` of ``loss`` w.r.t. the tuned entries of ``p``
+    (frozen entries get exactly 0).
+
+    ``"forward"``: forward-mode sensitivities, one ``jvp`` per tuned parameter, all of them
+    carried through the rollout together (``vmap`` over the tangent basis, so the primal
+    rollout runs once and the ~14 tangents ride along it as a batch), as DiffTune does.
+    Nothing is stored for a backward pass, so memory does not grow with the horizon.
+    ``"reverse"``: ``jax.value_and_grad`` (reverse mode through the ``lax.scan``; the RK4
+    step is under ``jax.checkpoint`` when the rollout config says so).
+    """
+    if mode not in GRADIENT_MODES:
+        raise S.ConfigError(f"gradient mode {mode!r} is not allowed; expected one of "
+                            f"{GRADIENT_MODES}")
+    if mode == "reverse":
+        def vg(p, batch):
+            out, g = jax.value_and_grad(loss, has_aux=True)(p, batch)
+            return out, jax.tree_util.tree_map(lambda a, m: a * m, g, mask)
+        return vg
+
+    def vg(p, batch):
+        value, jac, aux = forward_jacobian(lambda p_: loss(p_, batch), p, mask)
+        return (value, aux), jac
+
+    return vg
+
+
+def forward_jacobian(f, p: Params, mask: Params):
+    """``(f(p), df/dp, aux)`` for ``f(p) -> (value, aux)`` by forward mode: one ``jvp``
+    per tuned entry of ``p`` (where ``mask`` is 1), all carried through ``f`` together
+    (``vmap`` over the tangent basis: the primal runs once). ``df/dp`` is a ``Params``
+    whose leaves have ``value``'s shape appended after their own; frozen entries are 0."""
+    leaves, tdef = jax.tree_util.tree_flatten(mask)
+    where = [np.flatnonzero(np.ravel(np.asarray(m)) > 0) for m in leaves]
+    dim = int(sum(len(w) for w in where))
+    p_leaves = jax.tree_util.tree_leaves(p)
+    dtype = p_leaves[0].dtype
+
+    def tangent(v):  # v (dim, *rest) -> Params with leaves (*leaf.shape, *rest)
+        out, k = [], 0
+        rest = v.shape[1:]
+        for leaf, w in zip(p_leaves, where, strict=True):
+            t = jnp.zeros((leaf.size, *rest), dtype)
+            if len(w):
+                t = t.at[w].set(v[k:k + len(w)])
+            out.append(t.reshape(*leaf.shape, *rest))
+            k += len(w)
+        return jax.tree_util.tree_unflatten(tdef, out)
+
+    def directional(v):
+        return jax.jvp(f, (p,), (tangent(v),), has_aux=True)
+
+    value, dvalue, aux = jax.vmap(directional, out_axes=(None, 0, None))(
+        jnp.eye(dim, dtype=dtype))
+    return value, tangent(dvalue), aux
+
+
+def horizon_cost_function(scn: S.Scenario, spec: perturb.Spec, *, seed: int = 0,
+                          size: int = 2, freeze=DEFAULT_FROZEN, obj: Objective = Objective()):
+    """``(f, mask)``: ``f(p) -> (J(h) (K,), h (K,))``, the integral part of the tuning cost
+    (:func:`integral_cost`: tracking + torque) over ``[0, h]`` for every trace time ``h``
+    of the scenario's rollout, averaged over ``size`` samples of the draws of ``seed``;
+    ``p`` is in log space with the scenario's gains as the base."""
+    cfg = dataclasses.replace(scn.rollout, traces="scalars", checkpoint=False)
+    base = scn.gains
+    mask = masks(base, freeze)
+    b = make_batch(scn, spec, seed, size)
+    n = scn.model.dof
+
+    def f(p):
+        g = to_gains(p, base, mask)
+
+        def one(plant, dist, init, key):
+            res = ro.rollout(plant, scn.model, g, scn.trajectory, dist, init, cfg,
+                             scn.controller, key=key, noise=scn.noise, obstacles=scn.obstacles)
+            tr = res.traces
+            h = tr["t"] + cfg.dt
+            return integral_cost(tr["cost_p"], tr["cost_o"], tr["cost_tau"], h, obj, n), h
+
+        J, h = jax.vmap(one)(b.plants, b.disturbances, b.inits, b.keys)
+        return jnp.mean(J, axis=0), h[0]
+
+    return f, mask
+
+
+def gradient_vs_horizon(scn: S.Scenario, spec: perturb.Spec, gains: dict, *, seed: int = 0,
+                        size: int = 2, freeze=DEFAULT_FROZEN, obj: Objective = Objective(),
+                        compiler_options=None) -> dict:
+    """The norm of ``d J(h) / d log-gains`` against the horizon ``h`` for every trace time
+    at once (forward-mode sensitivities of :func:`horizon_cost_function`), for each set of
+    ``gains`` (``{label: Gains}``; one compile for all of them).
+
+    Through a stable closed loop it should level off as ``h`` grows; if it grows without
+    bound, tune on shorter (truncated) windows. Per label: ``horizon_s``, ``cost``,
+    ``grad_norm`` and ``grad`` (``{field: (*field shape, K)}``)."""
+    f, mask = horizon_cost_function(scn, spec, seed=seed, size=size, freeze=freeze, obj=obj)
+
+    @partial(jax.jit, compiler_options=compiler_options)
+    def run(p):
+        value, jac, h = forward_jacobian(f, p, mask)
+        sq = sum(jnp.sum(x**2, axis=tuple(range(x.ndim - 1)))
+                 for x in jax.tree_util.tree_leaves(jac))
+        return h, value, jnp.sqrt(sq), jac
+
+    outp = {"samples": size, "seed": seed}
+    for label, gl in gains.items():
+        h, value, gnorm, jac = run(from_gains(gl))
+        outp[label] = {"horizon_s": np.asarray(h).tolist(), "cost": np.asarray(value).tolist(),
+                       "grad_norm": np.asarray(gnorm).tolist(),
+                       "grad": {k: np.asarray(getattr(jac, k)).tolist() for k in FIELDS}}
+    return outp
+
+
 class TuneResult(NamedTuple):
     gains: ctl.Gains
     history: dict
@@ -200,16 +323,18 @@ class TuneResult(NamedTuple):
 def tune(scn: S.Scenario, spec: perturb.Spec, *, iterations: int = 40, batch: int = 16,
          val_batch: int | None = None, seed: int = 0, lr: float = 0.05,
          freeze=DEFAULT_FROZEN, obj: Objective = Objective(), patience: int = 10,
-         progress: bool = True) -> TuneResult:
-    """Adam on the log-gains over a training batch, early-stopped on a validation batch."""
+         gradient: str = "forward", progress: bool = True) -> TuneResult:
+    """Adam on the log-gains over a training batch, early-stopped on a validation batch.
+    ``gradient``: ``"forward"`` or ``"reverse"`` mode (:func:`value_and_grad`)."""
     if iterations < 1 or batch < 1:
         raise S.ConfigError("iterations and batch must be integers >= 1")
-    cfg = dataclasses.replace(scn.rollout, traces="none", checkpoint=True)
+    cfg = dataclasses.replace(scn.rollout, traces="none", checkpoint=gradient == "reverse")
     base = scn.gains
     mask = masks(base, freeze)
     train = make_batch(scn, spec, seed, batch)
     val = make_batch(scn, spec, seed + 1, val_batch or batch)
     loss = loss_function(scn, base, mask, obj, cfg)
+    vg = value_and_grad(loss, mask, gradient)
     sched = optax.cosine_decay_schedule(lr, iterations, alpha=0.1)
     opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(sched))
     p = from_gains(base)
@@ -217,8 +342,7 @@ def tune(scn: S.Scenario, spec: perturb.Spec, *, iterations: int = 40, batch: in
 
     @jax.jit
     def step(p, state, batch):
-        (value, aux), g = jax.value_and_grad(loss, has_aux=True)(p, batch)
-        g = jax.tree_util.tree_map(lambda a, m: a * m, g, mask)
+        (value, aux), g = vg(p, batch)
         upd, state = opt.update(g, state, p)
         gnorm = optax.tree.norm(g)
         return optax.apply_updates(p, upd), state, value, gnorm
@@ -326,6 +450,53 @@ def evaluate(scn: S.Scenario, spec: perturb.Spec, gains: ctl.Gains, seed: int, s
     }
 
 
+def test_monte_carlo(scn: S.Scenario, spec: perturb.Spec, gains: dict, seed: int, size: int,
+                     out) -> dict:
+    """The held-out test batch through the Monte Carlo engine once per set of ``gains``
+    (``{label: Gains}``; the same samples as :func:`evaluate` draws with ``seed``): a full
+    Monte Carlo folder ``out/test_<label>`` each, and ``out/test_envelopes.png`` with their
+    error envelopes on the same axes. Returns ``{label: summary of the UUB check}``."""
+    import shutil
+
+    from jaxrobust import montecarlo, plots
+    out = Path(out)
+    groups, rows = {}, {}
+    for label, g in gains.items():
+        s = dataclasses.replace(scn, gains=g)
+        folder = out / f"test_{label}"
+        if folder.exists():
+            shutil.rmtree(folder)
+        data, timing, cfg = montecarlo.run(s, spec, size, seed, folder, chunk=size,
+                                           progress=False)
+        summary, per = montecarlo.analyse(s, data, cfg)
+        montecarlo.write_report(folder, s, spec, data, summary, per, cfg, timing, seed,
+                                worst_traces=False)
+        t, groups[label] = montecarlo.envelope_series(s, data, cfg)
+        q, u = summary["quantiles"], summary["uub"]
+        rows[label] = {"z_sup_median": q["z_sup"]["p50"], "z_sup_max": q["z_sup"]["max"],
+                       "e_p_max_p95_m": q["e_p_max"]["p95"],
+                       "bound_at_Ts_median": u["bound_at_Ts"]["p50"],
+                       "inside_bound": u["fraction_inside_bound"],
+                       "assumption_29_held_throughout": u["assumption_29_held_throughout"],
+                       "spec_probability": summary["spec"]["probability"],
+                       "diverged": summary["diverged"], "stopped": summary["stopped"]}
+    plots.envelopes(t, None, out / "test_envelopes.png", groups=groups,
+                    title=f"Held-out test batch ({size} samples): " + " vs ".join(gains))
+    return rows
+
+
+def _horizon_summary(diag):
+    """Growth of the gradient norm over the second half of the horizon, per gain set."""
+    if diag is None:
+        return None
+    out = {"wall_s": diag["wall_s"]}
+    for k in ("before", "after"):
+        g = np.asarray(diag[k]["grad_norm"])
+        out[k] = {"grad_norm_at_T": float(g[-1]), "grad_norm_at_T_half": float(g[len(g) // 2]),
+                  "max_over_h": float(np.max(g))}
+    return out
+
+
 def _gains_dict(g: ctl.Gains) -> dict:
     return {f: np.asarray(getattr(g, f)).tolist() for f in FIELDS}
 
@@ -360,7 +531,7 @@ def main(args, scn: S.Scenario) -> int:
           f"uncertainty {args.uncertainty:.0%} -> {out}", flush=True)
     t0 = time.perf_counter()
     res = tune(scn, spec, iterations=args.iterations, batch=args.batch, seed=args.seed,
-               lr=args.lr, progress=not args.no_progress)
+               lr=args.lr, gradient=args.gradient, progress=not args.no_progress)
     wall = time.perf_counter() - t0
     rs_gains, rs_hist = random_search(scn, spec, res.history["rollouts"], batch=args.batch,
                                       seed=args.seed)
@@ -369,12 +540,31 @@ def main(args, scn: S.Scenario) -> int:
     after = evaluate(scn, spec, res.gains, test_seed, test_size)
     baseline = evaluate(scn, spec, rs_gains, test_seed, test_size)
     out.mkdir(parents=True, exist_ok=True)
+    t_mc = time.perf_counter()
+    mc = test_monte_carlo(scn, spec, {"before": scn.gains, "after": res.gains}, test_seed,
+                          test_size, out)
+    mc_s = time.perf_counter() - t_mc
+    diag = None
+    if not args.no_grad_diagnostic:
+        t_d = time.perf_counter()
+        diag = gradient_vs_horizon(scn, spec, {"before": scn.gains, "after": res.gains},
+                                   seed=args.seed)
+        diag["wall_s"] = time.perf_counter() - t_d
+        io.write_json(out / "grad_vs_horizon.json", diag)
+        plots.curves(diag["before"]["horizon_s"],
+                     {f"{k} tuning": diag[k]["grad_norm"] for k in ("before", "after")},
+                     out / "grad_vs_horizon.png", xlabel="horizon h [s]",
+                     ylabel="||dJ(h) / d log-gains||",
+                     title=f"Gradient norm vs horizon ({diag['samples']} training samples)",
+                     logy=True)
     (out / "gains.toml").write_text(gains_toml(res.gains))
     (out / "gains_random_search.toml").write_text(gains_toml(rs_gains))
     summary = {"before": before, "after": after, "random_search": baseline,
                "improvement_tracking_cost": before["tracking_cost_mean"]
                / max(after["tracking_cost_mean"], 1e-300),
-               "timing": dict(res.timing, wall_s=wall), "history": res.history,
+               "test_monte_carlo": mc, "grad_vs_horizon": _horizon_summary(diag),
+               "timing": dict(res.timing, wall_s=wall, test_monte_carlo_s=mc_s),
+               "history": res.history,
                "initial_gains": _gains_dict(scn.gains), "tuned_gains": _gains_dict(res.gains)}
     io.write_json(out / "summary.json", summary)
     it = np.arange(1, len(res.history["train"]) + 1)
@@ -393,6 +583,16 @@ def main(args, scn: S.Scenario) -> int:
           f"peak torque {before['tau_peak_max_Nm']:.3g} -> {after['tau_peak_max_Nm']:.3g} N m, "
           f"stopped {after['stopped']}; random search at equal rollouts: "
           f"{baseline['tracking_cost_mean']:.3g}")
-    print(f"wrote {out / 'gains.toml'} and summary.json, loss.png, gains.png "
+    for k, r in mc.items():
+        print(f"test Monte Carlo, {k} tuning: median sup||z|| after T_s {r['z_sup_median']:.3g} "
+              f"(Theorem 1 bound {r['bound_at_Ts_median']:.3g}, inside {r['inside_bound']:.0%}), "
+              f"P(spec) {r['spec_probability']:.3g}, diverged {r['diverged']}")
+    if diag is not None:
+        hs = summary["grad_vs_horizon"]
+        print("gradient norm at T/2 -> T: " + ", ".join(
+            f"{k} {hs[k]['grad_norm_at_T_half']:.3g} -> {hs[k]['grad_norm_at_T']:.3g}"
+            for k in ("before", "after")))
+    print(f"wrote {out / 'gains.toml'} and summary.json, loss.png, gains.png, "
+          f"test_envelopes.png, grad_vs_horizon.png "
           f"(compile {res.timing['compile_s']:.1f} s, run {res.timing['run_s']:.1f} s)")
     return 0

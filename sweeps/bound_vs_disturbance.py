@@ -6,7 +6,7 @@ from jaxrobust.scenario import PAPER
 from jaxrobust.sweep import plot_bounds, run_sweep
 
 args = parse(__doc__)
-amps = [0.25, 1.0, 4.0, 16.0]
+amps = [0.25, 1.0, 4.0, 16.0, 64.0]
 a0 = PAPER["disturbance"]["amplitude"]
 cols = run_sweep("bound_vs_disturbance",
                  [{"label": a, "overrides": {"disturbance": {"amplitude": [a * x for x in a0]}}}

@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import assert_close, fast_jit
 
 from jaxrobust import perturb, tune
 from jaxrobust import scenario as S
@@ -14,6 +15,13 @@ from jaxrobust import scenario as S
 # the gains matter from the first step.
 OVERRIDES = {"simulation": {"duration": 0.1, "dt": 2.5e-4, "settle_time": 0.05},
              "initial": {"position_offset": [0.01, -0.01, 0.005]}}
+
+
+@pytest.fixture(scope="module")
+def reverse_grad(setup):
+    """The tuner's reverse-mode ``((loss, aux), grad)`` at gains (51), compiled once."""
+    scn, _, mask, loss, batch = setup
+    return fast_jit(tune.value_and_grad(loss, mask, "reverse"))(tune.from_gains(scn.gains), batch)
 
 
 @pytest.fixture(scope="module")
@@ -41,11 +49,11 @@ def test_log_map_round_trip_and_freezing(setup):
         tune.masks(scn.gains, ("K_x",))
 
 
-def test_gradient_matches_central_finite_differences(setup):
+def test_gradient_matches_central_finite_differences(setup, reverse_grad):
     scn, _, mask, loss, batch = setup
     p = tune.from_gains(scn.gains)
     f = jax.jit(lambda p: loss(p, batch)[0])
-    g = jax.jit(jax.grad(lambda p: loss(p, batch)[0]))(p)
+    g = reverse_grad[1]
     # Frozen parameters get no gradient through the mask of to_gains.
     assert float(jnp.abs(g.rho[1])) == 0.0 and float(jnp.abs(g.k)) == 0.0
     h = 1e-5
@@ -57,6 +65,44 @@ def test_gradient_matches_central_finite_differences(setup):
         fd = (float(up) - float(dn)) / (2 * h)
         ad = float(getattr(g, field)[idx] if idx is not None else getattr(g, field))
         assert ad == pytest.approx(fd, rel=2e-4, abs=1e-8 * max(1.0, abs(fd))), field
+
+
+def test_forward_mode_gradient_equals_reverse_mode(setup, reverse_grad):
+    scn, _, mask, loss, batch = setup
+    (v_f, _), g_f = fast_jit(tune.value_and_grad(loss, mask, "forward"))(
+        tune.from_gains(scn.gains), batch)
+    (v_r, _), g_r = reverse_grad
+    assert float(v_f) == pytest.approx(float(v_r), rel=1e-13)
+    assert_close(g_f, g_r, tol=(1e-9, 1e-12))
+    assert float(jnp.abs(g_f.rho[1])) == 0.0 and float(jnp.abs(g_f.k)) == 0.0  # frozen
+    with pytest.raises(S.ConfigError, match="gradient mode"):
+        tune.value_and_grad(loss, mask, "central")
+
+
+def test_gradient_vs_horizon_matches_finite_differences(setup):
+    # The diagnostic's forward-mode d J(h) / d log K_p1 at every horizon h against central
+    # differences of J(h) itself; at the end, J(T) is the integral part of the loss.
+    scn, spec, _, _, _ = setup
+    f, mask = tune.horizon_cost_function(scn, spec, size=1)
+    diag = tune.gradient_vs_horizon(scn, spec, {"paper": scn.gains}, size=1,
+                                    compiler_options=_fast_options())
+    d = diag["paper"]
+    p = tune.from_gains(scn.gains)
+    J = fast_jit(lambda p_: f(p_)[0])
+    np.testing.assert_allclose(np.asarray(J(p)), d["cost"], rtol=1e-12)
+    h = 1e-5
+    e = jnp.zeros(3).at[0].set(h)
+    fd = (np.asarray(J(p._replace(K_p=p.K_p + e))) - np.asarray(J(p._replace(K_p=p.K_p - e))))
+    fd /= 2 * h
+    ad = np.asarray(d["grad"]["K_p"])[0]
+    np.testing.assert_allclose(ad, fd, rtol=2e-4, atol=1e-8 * np.max(np.abs(fd)))
+    assert np.all(np.asarray(d["grad_norm"]) >= np.abs(ad) * (1 - 1e-12))
+    assert len(d["horizon_s"]) == scn.rollout.n_trace and d["horizon_s"][-1] <= 0.1 + 1e-12
+
+
+def _fast_options():
+    from conftest import FAST_COMPILE
+    return FAST_COMPILE if jax.default_backend() == "cpu" else None
 
 
 def test_tuner_lowers_validation_loss_and_keeps_frozen(setup):
