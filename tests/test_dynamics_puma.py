@@ -262,3 +262,89 @@ def test_to_rtb_friction_maps_viscous_and_coulomb(rtb):
     _, qd, _ = _states(robot, n=8, qd_min=0.2)
     ours = jax.vmap(lambda v: dynamics.friction(robot, v))(jnp.asarray(qd))
     assert_close(ours, -np.stack([ref.friction(v) for v in qd]), "oracle")
+
+
+# Armstrong, Khatib & Burdick 1986 as tabulated in MATLAB RTB mdl_puma560akb.m, typed here
+# again from that file (not imported from jaxrobust): RevoluteMDH(d, a, alpha) rows, COM
+# r and inertia [Ixx Iyy Izz Ixy Iyz Ixz] in the modified-DH link frames, Jm and G.
+AKB_TABLE = [  # d, a, alpha
+    (0.0, 0.0, 0.0),
+    (0.2435, 0.0, -np.pi / 2),
+    (-0.0934, 0.4318, 0.0),
+    (0.4331, -0.0203, np.pi / 2),
+    (0.0, 0.0, -np.pi / 2),
+    (0.0, 0.0, np.pi / 2),
+]
+AKB_M = [0.0, 17.4, 4.8, 0.82, 0.34, 0.09]
+AKB_R = [[0, 0, 0], [0.068, 0.006, -0.016], [0, -0.070, 0.014], [0, 0, -0.019], [0, 0, 0],
+         [0, 0, 0.032]]
+AKB_I = [[0, 0, 0.35, 0, 0, 0], [0.13, 0.524, 0.539, 0, 0, 0], [0.066, 0.0125, 0.066, 0, 0, 0],
+         [1.8e-3, 1.8e-3, 1.3e-3, 0, 0, 0], [0.3e-3, 0.3e-3, 0.4e-3, 0, 0, 0],
+         [0.15e-3, 0.15e-3, 0.04e-3, 0, 0, 0]]
+AKB_JM = [291e-6, 409e-6, 299e-6, 35e-6, 35e-6, 35e-6]
+AKB_G = [-62.6111, 107.815, -53.7063, 76.0364, 71.923, 76.686]
+
+
+def _rtb_akb(rtb, armature=True):
+    links = [rtb.RevoluteMDH(d=d, a=a, alpha=al, m=m, r=r, I=I, Jm=jm if armature else 0.0,
+                             G=g)
+             for (d, a, al), m, r, I, jm, g in zip(AKB_TABLE, AKB_M, AKB_R, AKB_I, AKB_JM, AKB_G,
+                                                   strict=True)]
+    return rtb.DHRobot(links, name="puma560akb")
+
+
+def _akb_geometry(robot):
+    """``robot`` on AKB's own kinematics (the standard-DH form of their table)."""
+    from jaxrobust.robots.puma560 import AKB_SDH_D
+    return robot.replace(d=jnp.asarray(AKB_SDH_D, robot.d.dtype))
+
+
+def test_akb_frames_are_constant_and_the_end_effectors_agree(rtb):
+    """The MDH-to-SDH link transforms of :func:`akb_frames` hold at random ``q`` (our
+    kinematics on both chains), and RTB's forward kinematics of AKB's table is ours on
+    AKB's geometry up to that constant tool transform; on the consensus geometry the end
+    effectors differ by the tables' 0.05 mm and 1.3 mm (up to 2.5 mm)."""
+    from jaxrobust.robots.puma560 import AKB_OFFSET, akb_frames
+    ours = _akb_geometry(robots.puma560(friction=False))
+    mdh = robots.make_robot(a=[r[1] for r in AKB_TABLE], alpha=[r[2] for r in AKB_TABLE],
+                            d=[r[0] for r in AKB_TABLE], offset=AKB_OFFSET, mass=AKB_M,
+                            com=AKB_R, inertia=AKB_I, convention="modified")
+    R, p = akb_frames()
+    q, _, _ = _states(ours, n=16)
+    fo = jax.vmap(lambda x: kinematics.frames(ours, x))(q)
+    fm = jax.vmap(lambda x: kinematics.frames(mdh, x))(q)
+    # T_ours_i X_i = T_akb_i for every link and state.
+    assert_close(jnp.einsum("sijk,ikl->sijl", fo.R, R), fm.R, "oracle")
+    assert_close(fo.p + jnp.einsum("sijk,ik->sij", fo.R, p), fm.p, "oracle")
+    ref = _rtb_akb(rtb)
+    T = np.stack([ref.fkine(qi + AKB_OFFSET).A for qi in q])
+    assert_close(T[:, :3, :3], fo.R[:, -1] @ R[-1], "oracle")
+    assert_close(T[:, :3, 3], fo.p[:, -1] + fo.R[:, -1] @ p[-1], "oracle")
+    cons = robots.puma560(friction=False)
+    fc = jax.vmap(lambda x: kinematics.frames(cons, x))(q)
+    gap = np.linalg.norm(T[:, :3, 3] - (fc.p[:, -1] + fc.R[:, -1] @ p[-1]), axis=-1)
+    assert 1e-4 < gap.max() < 3e-3
+
+
+@pytest.mark.parametrize("armature", [True, False], ids=["armature", "noarmature"])
+def test_akb_inertials_vs_rtb_mdh(rtb, armature):
+    """Our dynamics with :func:`akb_inertials` (our standard-DH frames, AKB's geometry)
+    against RTB's ``inertia``, ``gravload`` and ``rne`` of AKB's modified-DH table, at
+    ``q_akb = q + AKB_OFFSET``, friction off on both sides."""
+    from jaxrobust.robots.puma560 import AKB_OFFSET
+    robot = _akb_geometry(robots.puma560(inertials="akb", armature=armature, friction=False))
+    ref = _rtb_akb(rtb, armature)
+    q, qd, qdd = _states(robot)
+    ours = _ours(robot, q, qd, qdd)
+    qa = q + AKB_OFFSET
+    want = dict(
+        M=np.stack([ref.inertia(qi) for qi in qa]),
+        G=np.stack([ref.gravload(qi) for qi in qa]),
+        tau=ref.rne(qa, qd, qdd),
+        h=ref.rne(qa, qd, np.zeros_like(qdd)),
+    )
+    for key, value in want.items():
+        assert_close(ours[key], value, "oracle", err_msg=f"{key} vs RTB (AKB, modified DH)")
+    # Not the consensus set by another name: M differs by tens of percent.
+    cons = _ours(_akb_geometry(robots.puma560(armature=armature, friction=False)), q, qd, qdd)
+    assert np.max(np.abs(cons["M"] - want["M"])) > 0.05
