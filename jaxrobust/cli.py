@@ -54,6 +54,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
     s.add_argument("--spec-p", type=float, default=1e-3,
                    help="spec: ||e_p|| after T_s below this (m) for the success probability")
+    s.add_argument("--plant-set", choices=["nominal", "akb"],
+                   help="parameter set the plants start from (overrides perturbation.plant_set; "
+                        "akb: Armstrong, Khatib & Burdick 1986, PUMA 560 only)")
     s.add_argument("--no-progress", action="store_true")
     s = sub.add_parser("tune", help="gradient tuning of the gains with optax")
     _common(s, "runs/tune")

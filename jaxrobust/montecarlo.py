@@ -68,27 +68,11 @@ def sample_function(scn: S.Scenario, spec: perturb.Spec, seed: int):
     """
     cfg = mc_rollout_config(scn)
     n = scn.model.dof
-    n_dist = scn.disturbance.amplitude.shape[1]
     dtype = scn.init.q.dtype
 
     def one(i, a):
         model = a["model"]
-        # Draws that would act on a parameter the nominal model does not have (zero
-        # mass, no armature, no sigmoid friction) are zeroed, so they cannot show up
-        # as spurious sensitivities.
-        has = lambda x: (jnp.abs(x) > 0).astype(dtype)
-        inert = has(jnp.sum(jnp.abs(model.inertia), axis=(1, 2)))
-        active = {
-            "mass": has(model.mass), "com": has(model.mass)[:, None],
-            "armature": has(model.armature),
-            "friction": has(jnp.abs(model.viscous) + jnp.abs(model.coulomb_pos)
-                            + jnp.abs(model.sigmoid_phi1)),
-            "friction_shape": has(model.sigmoid_phi1)[:, None],
-            "inertia": inert, "inertia_tilt": inert,
-        }
-        v = perturb.variates(spec, seed, i, n, n_dist, dtype)
-        v = {k: x * active[k] if k in active else x for k, x in v.items()}
-        plant, dist, init = perturb.apply(spec, v, model, a["disturbance"], a["init"])
+        v, plant, dist, init = perturb.draw(spec, seed, i, model, a["disturbance"], a["init"])
         res = ro.rollout(plant, model, a["gains"], a["traj"], dist, init, cfg,
                          scn.controller, key=v["noise_key"], noise=a["noise"],
                          obstacles=a["obstacles"])
@@ -219,6 +203,10 @@ def run(scn: S.Scenario, spec: perturb.Spec, n_samples: int, seed: int, out, *,
         raise S.ConfigError(f"samples = {n_samples} is not allowed; expected an integer >= 1")
     if chunk < 1:
         raise S.ConfigError(f"chunk = {chunk} is not allowed; expected an integer >= 1")
+    try:
+        perturb.check(spec, scn.model)
+    except ValueError as e:
+        raise S.ConfigError(str(e)) from None
     out = Path(out)
     chunks_dir = out / "chunks"
     devices = list(jax.local_devices() if devices is None else devices)
@@ -434,11 +422,7 @@ def per_sample_table(data: dict, per: dict) -> dict:
 
 def worst_sample_traces(scn, spec, seed, index: int) -> dict:
     """Full traces of one sample (re-run alone: the same ``(seed, i)`` gives the same plant)."""
-    n = scn.model.dof
-    n_dist = scn.disturbance.amplitude.shape[1]
-    dtype = scn.init.q.dtype
-    v = perturb.variates(spec, seed, index, n, n_dist, dtype)
-    plant, dist, init = perturb.apply(spec, v, scn.model, scn.disturbance, scn.init)
+    v, plant, dist, init = perturb.draw(spec, seed, index, scn.model, scn.disturbance, scn.init)
     cfg = replace(mc_rollout_config(scn), traces="full")
     res = S.run_rollout(dict(plant=plant, model=scn.model, gains=scn.gains, traj=scn.trajectory,
                              disturbance=dist, init=init), cfg, scn.controller, scn.noise,
@@ -519,6 +503,7 @@ def render_report(scn, s, cfg) -> str:
         f"# Monte Carlo robustness report: {scn.model.name}, {scn.controller.task} task",
         "",
         f"{s['samples']} samples, perturbation level {s['perturbation']['uncertainty']:.0%} "
+        f"about the {s['perturbation']['plant_set']!r} plant set "
         f"(see `summary.json` for the full spec), {cfg.n_steps} RK4 steps of {cfg.dt:g} s, "
         f"T_s = {cfg.settle_time:g} s. Diverged: {s['diverged']}; stopped (any stop flag): "
         f"{s['stopped']}; status counts: {s['status_counts']}.",
@@ -596,14 +581,18 @@ def main(args, scn: S.Scenario) -> int:
     ):
         if not ok or (isinstance(val, float) and not np.isfinite(val)):
             raise S.ConfigError(f"{name} = {val} is not allowed; expected {allowed}")
+    pert = dict(scn.config.get("perturbation", {}))
+    if getattr(args, "plant_set", None) is not None:  # --plant-set overrides the file
+        pert["plant_set"] = args.plant_set
     try:
-        spec = perturb.spec_from_dict(scn.config.get("perturbation", {}), args.uncertainty)
+        spec = perturb.spec_from_dict(pert, args.uncertainty)
+        perturb.check(spec, scn.model)
     except ValueError as e:
         raise S.ConfigError(str(e)) from None
     out = Path(args.out)
     print(f"Monte Carlo: {args.samples} samples of {scn.model.name} ({scn.controller.task} task), "
-          f"uncertainty {args.uncertainty:.0%}, seed {args.seed}, {len(jax.local_devices())} "
-          f"device(s) -> {out}", flush=True)
+          f"plant set {spec.plant_set}, uncertainty {args.uncertainty:.0%}, seed {args.seed}, "
+          f"{len(jax.local_devices())} device(s) -> {out}", flush=True)
     data, timing, cfg = run(scn, spec, args.samples, args.seed, out, chunk=args.chunk,
                             resume=args.resume, progress=not args.no_progress)
     summary, per = analyse(scn, data, cfg, spec_p=args.spec_p)

@@ -31,6 +31,14 @@ field                effect on sample ``i``                              level u
 
 Relative fields left unset take the global ``uncertainty`` level (``--uncertainty``);
 absolute ones (``q0``, ``qd0``, ``orientation0``) default to ``fixed``.
+
+Structured mismatch: ``plant_set`` (:data:`PLANT_SETS`) names the parameter set
+each sample's plant starts from before the draws above act on it. ``"nominal"``
+(the default) is the controller's model itself; ``"akb"`` (PUMA 560 only) swaps
+in the Armstrong, Khatib & Burdick 1986 masses, COMs, inertias and motor inertias
+(:func:`jaxrobust.robots.puma560.akb_inertials`), keeping the nominal kinematics,
+friction, payload and limits (AKB give no friction). At ``uncertainty = 0`` the
+plant is exactly that set; the controller keeps the nominal model either way.
 Physical validity: multiplicative factors are floored at 0.05 (a normal draw
 could otherwise flip a sign), so masses stay positive and inertia tensors stay
 positive definite (a positive scale and a rotation of a PD matrix); the
@@ -72,6 +80,7 @@ class Dist:
 RELATIVE = ("mass", "com", "inertia", "payload", "armature", "friction", "friction_shape",
             "dist_amplitude", "dist_freq", "dist_phase")
 ABSOLUTE = ("q0", "qd0", "orientation0")
+PLANT_SETS = ("nominal", "akb")
 
 
 @dataclass(frozen=True)
@@ -80,6 +89,7 @@ class Spec:
 
     uncertainty: float = 0.2
     payload_max: float = 2.5  # kg, the PUMA 560's rated payload
+    plant_set: str = "nominal"  # what the plant starts from, one of PLANT_SETS
     mass: Dist = field(default_factory=Dist)
     com: Dist = field(default_factory=Dist)
     inertia: Dist = field(default_factory=Dist)
@@ -99,6 +109,9 @@ class Spec:
             raise ValueError(f"uncertainty must be in [0, 1), got {self.uncertainty}")
         if not (np.isfinite(self.payload_max) and self.payload_max >= 0):
             raise ValueError(f"payload_max must be >= 0 kg, got {self.payload_max}")
+        if self.plant_set not in PLANT_SETS:
+            raise ValueError(f"perturbation.plant_set = {self.plant_set!r} is not allowed; "
+                             f"expected one of {', '.join(map(repr, PLANT_SETS))}")
 
     def level(self, name: str) -> float:
         d = getattr(self, name)
@@ -107,7 +120,8 @@ class Spec:
         return self.uncertainty if d.level is None else d.level
 
     def describe(self) -> dict:
-        out = {"uncertainty": self.uncertainty, "payload_max_kg": self.payload_max}
+        out = {"uncertainty": self.uncertainty, "payload_max_kg": self.payload_max,
+               "plant_set": self.plant_set}
         for f in fields(self):
             if f.name in RELATIVE + ABSOLUTE:
                 d = getattr(self, f.name)
@@ -117,14 +131,22 @@ class Spec:
 
 def spec_from_dict(d: dict, uncertainty: float, payload_max: float = 2.5) -> Spec:
     """Build a Spec from a TOML ``[perturbation]`` table, e.g. ``mass = {kind =
-    "normal", level = 0.1}`` or ``mass = 0.1`` (uniform at that level)."""
+    "normal", level = 0.1}`` or ``mass = 0.1`` (uniform at that level), ``plant_set =
+    "akb"``."""
     kw = {}
     for k, v in d.items():
         if k == "payload_max":
             payload_max = float(v)
             continue
+        if k == "plant_set":
+            if not isinstance(v, str):
+                raise ValueError(f"perturbation.plant_set = {v!r} is not allowed; expected one "
+                                 f"of {', '.join(map(repr, PLANT_SETS))}")
+            kw[k] = v
+            continue
         if k not in RELATIVE + ABSOLUTE:
-            raise ValueError(f"unknown perturbation.{k}; allowed: {', '.join(RELATIVE + ABSOLUTE)}")
+            allowed = ", ".join(RELATIVE + ABSOLUTE + ("payload_max", "plant_set"))
+            raise ValueError(f"unknown perturbation.{k}; allowed: {allowed}")
         if isinstance(v, dict):
             unknown = set(v) - {"kind", "level"}
             if unknown:
@@ -178,25 +200,51 @@ def _axis_rotation(axis, angle):
     return quat.to_matrix(quat.from_axis_angle(axis, angle))
 
 
+def check(spec: Spec, model: Robot) -> None:
+    """Raise ``ValueError`` (naming the field) if ``spec`` cannot act on ``model``."""
+    if spec.plant_set == "akb" and (model.name != "puma560" or model.dof != 6):
+        raise ValueError(f"perturbation.plant_set = 'akb' is a PUMA 560 parameter set; the "
+                         f"robot is {model.name!r} (allowed for it: 'nominal')")
+
+
+def plant_base(spec: Spec, model: Robot) -> Robot:
+    """The unperturbed plant: ``model`` itself, or the published set ``spec.plant_set``
+    in its place (inertials only; the armature stays off where the model has none)."""
+    check(spec, model)
+    if spec.plant_set == "nominal":
+        return model
+    from jaxrobust.robots.puma560 import akb_inertials
+    x = akb_inertials()
+    dt = model.mass.dtype
+    return model.replace(
+        mass=jnp.asarray(x["mass"], dt),
+        com=jnp.asarray(x["com"], dt),
+        inertia=jnp.asarray(x["inertia"], dt),
+        armature=jnp.where(model.armature != 0, jnp.asarray(x["armature"], dt), 0.0),
+    )
+
+
 def apply(spec: Spec, v: dict, model: Robot, disturbance: ro.Disturbance, init: ro.Initial):
-    """``(plant, disturbance, init)`` of one sample from its variates ``v``."""
+    """``(plant, disturbance, init)`` of one sample from its variates ``v``; the plant is
+    :func:`plant_base` perturbed, ``model`` (nominal) places the perturbed start."""
+    base = plant_base(spec, model)
     rot = jax.vmap(lambda a, t: _axis_rotation(a, t * INERTIA_TILT))(v["inertia_axis"],
                                                                       v["inertia_tilt"])
     s = _factor(v["inertia"])[:, None, None]
-    inertia = s * jnp.einsum("jab,jbc,jdc->jad", rot, model.inertia, rot)
+    inertia = s * jnp.einsum("jab,jbc,jdc->jad", rot, base.inertia, rot)
     ff = _factor(v["friction"])
-    plant = model.replace(
-        mass=model.mass * _factor(v["mass"]),
-        com=model.com + COM_SCALE * v["com"],
+    plant = base.replace(
+        mass=base.mass * _factor(v["mass"]),
+        com=base.com + COM_SCALE * v["com"],
         inertia=inertia,
-        armature=model.armature * _factor(v["armature"]),
-        viscous=model.viscous * ff,
-        coulomb_pos=model.coulomb_pos * ff,
-        coulomb_neg=model.coulomb_neg * ff,
-        sigmoid_phi1=model.sigmoid_phi1 * ff,
-        sigmoid_phi2=model.sigmoid_phi2 * _factor(v["friction_shape"][:, 0]),
-        sigmoid_phi3=model.sigmoid_phi3 * _factor(v["friction_shape"][:, 1]),
-        payload_mass=model.payload_mass + spec.payload_max * v["payload"],
+        armature=base.armature * _factor(v["armature"]),
+        viscous=base.viscous * ff,
+        coulomb_pos=base.coulomb_pos * ff,
+        coulomb_neg=base.coulomb_neg * ff,
+        sigmoid_phi1=base.sigmoid_phi1 * ff,
+        sigmoid_phi2=base.sigmoid_phi2 * _factor(v["friction_shape"][:, 0]),
+        sigmoid_phi3=base.sigmoid_phi3 * _factor(v["friction_shape"][:, 1]),
+        payload_mass=base.payload_mass + spec.payload_max * v["payload"],
     )
     dist = ro.Disturbance(
         amplitude=disturbance.amplitude * _factor(v["dist_amplitude"]),
@@ -212,6 +260,31 @@ def apply(spec: Spec, v: dict, model: Robot, disturbance: ro.Disturbance, init: 
         q0 = kinematics.inverse(model, p, dR @ R, q0, iterations=60).q
     new_init = ro.Initial(q0, init.qd + v["qd0"], init.e_ref)
     return plant, dist, new_init
+
+
+def draw(spec: Spec, seed: int, i, model: Robot, disturbance: ro.Disturbance,
+         init: ro.Initial):
+    """Sample ``i`` of ``seed``: ``(variates, plant, disturbance, init)``.
+
+    Draws that would act on a parameter the unperturbed plant does not have (zero
+    mass, no armature, no sigmoid friction) are zeroed, so they cannot show up as
+    spurious sensitivities."""
+    n = model.dof
+    dtype = init.q.dtype
+    base = plant_base(spec, model)
+    has = lambda x: (jnp.abs(x) > 0).astype(dtype)
+    inert = has(jnp.sum(jnp.abs(base.inertia), axis=(1, 2)))
+    active = {
+        "mass": has(base.mass), "com": has(base.mass)[:, None],
+        "armature": has(base.armature),
+        "friction": has(jnp.abs(base.viscous) + jnp.abs(base.coulomb_pos)
+                        + jnp.abs(base.sigmoid_phi1)),
+        "friction_shape": has(base.sigmoid_phi1)[:, None],
+        "inertia": inert, "inertia_tilt": inert,
+    }
+    v = variates(spec, seed, i, n, disturbance.amplitude.shape[1], dtype)
+    v = {k: x * active[k] if k in active else x for k, x in v.items()}
+    return (v, *apply(spec, v, model, disturbance, init))
 
 
 def validity(nominal: Robot, plant_inertia, plant_mass) -> dict:

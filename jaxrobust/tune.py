@@ -147,13 +147,8 @@ class Batch(NamedTuple):
 
 def make_batch(scn: S.Scenario, spec: perturb.Spec, seed: int, size: int) -> Batch:
     """``size`` perturbed samples drawn exactly as the Monte Carlo draws them."""
-    n = scn.model.dof
-    n_dist = scn.disturbance.amplitude.shape[1]
-    dtype = scn.init.q.dtype
-
     def one(i):
-        v = perturb.variates(spec, seed, i, n, n_dist, dtype)
-        plant, dist, init = perturb.apply(spec, v, scn.model, scn.disturbance, scn.init)
+        v, plant, dist, init = perturb.draw(spec, seed, i, scn.model, scn.disturbance, scn.init)
         return plant, dist, init, v["noise_key"]
 
     return Batch(*jax.jit(jax.vmap(one))(jnp.arange(size)))
@@ -353,6 +348,7 @@ def main(args, scn: S.Scenario) -> int:
             raise S.ConfigError(f"{name} = {val} is not allowed; expected {allowed}")
     try:
         spec = perturb.spec_from_dict(scn.config.get("perturbation", {}), args.uncertainty)
+        perturb.check(spec, scn.model)
     except ValueError as e:
         raise S.ConfigError(str(e)) from None
     out = Path(args.out)

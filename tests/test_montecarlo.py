@@ -184,3 +184,84 @@ def test_cli_montecarlo_validates(capsys, tmp_path):
     err = capsys.readouterr().err
     assert "error:" in err and "Traceback" not in err
     assert not Path(tmp_path / "x" / "manifest.json").exists()
+
+
+# Structured mismatch: the plants start from a second published PUMA 560 set.
+
+
+def test_plant_set_akb_is_the_plant_at_zero_uncertainty(scn):
+    from jaxrobust.robots.puma560 import akb_inertials
+    akb = akb_inertials()
+    spec = perturb.Spec(uncertainty=0.0, plant_set="akb")
+    v, plant, dist, init = jax.vmap(lambda i: perturb.draw(spec, 5, i, scn.model,
+                                                           scn.disturbance, scn.init))(
+        jnp.arange(3))
+    for key in ("mass", "com", "inertia", "armature"):
+        np.testing.assert_array_equal(np.asarray(getattr(plant, key)),
+                                      np.broadcast_to(akb[key], (3, *akb[key].shape)), key)
+    assert np.all(np.asarray(plant.mass)[:, 1] == 17.4)
+    # Kinematics, friction and the disturbance are the nominal ones; the model is untouched.
+    for key in ("a", "d", "alpha", "viscous", "coulomb_pos", "tau_max"):
+        np.testing.assert_array_equal(np.asarray(getattr(plant, key))[0],
+                                      np.asarray(getattr(scn.model, key)), key)
+    np.testing.assert_array_equal(np.asarray(dist.amplitude)[0],
+                                  np.asarray(scn.disturbance.amplitude))
+    assert float(scn.model.armature[1]) != float(plant.armature[0, 1])
+
+
+def test_plant_set_draws_act_on_top_of_the_set(scn):
+    """At 20 % the plants scatter about AKB's numbers, not the consensus ones (AKB's
+    joint-2 armature is 2.05 times the consensus value); the draws are those of the
+    nominal set, so sample i is still a pure function of (seed, i)."""
+    from jaxrobust.robots.puma560 import akb_inertials
+    akb = akb_inertials()
+    nom, ak = (perturb.Spec(uncertainty=0.2, plant_set=s) for s in ("nominal", "akb"))
+    draw = lambda spec: jax.vmap(lambda i: perturb.draw(spec, 5, i, scn.model, scn.disturbance,
+                                                        scn.init))(jnp.arange(32))
+    v_n, p_n, _, _ = draw(nom)
+    v_a, p_a, _, _ = draw(ak)
+    for k in v_n:
+        if k != "noise_key":
+            np.testing.assert_array_equal(np.asarray(v_n[k]), np.asarray(v_a[k]), k)
+    ratio = np.asarray(p_a.armature) / akb["armature"]
+    assert np.all((ratio >= 0.8 - 1e-12) & (ratio <= 1.2 + 1e-12)) and np.ptp(ratio) > 0.1
+    np.testing.assert_allclose(np.asarray(p_a.mass)[:, 1:] / akb["mass"][1:],
+                               np.asarray(p_n.mass)[:, 1:] / np.asarray(scn.model.mass)[1:],
+                               rtol=1e-14)
+
+
+def test_plant_set_bad_values_are_config_errors(scn, capsys, tmp_path):
+    with pytest.raises(ValueError, match=r"perturbation\.plant_set = 'weird'.*'nominal', 'akb'"):
+        perturb.spec_from_dict({"plant_set": "weird"}, 0.2)
+    with pytest.raises(ValueError, match=r"perturbation\.plant_set = 3"):
+        perturb.spec_from_dict({"plant_set": 3}, 0.2)
+    from jaxrobust import cli
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[perturbation]\nplant_set = 'lee'\n")
+    assert cli.main(["montecarlo", "--config", str(bad), "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err
+    assert "perturbation.plant_set" in err and "'akb'" in err and "Traceback" not in err
+    # A PUMA 560 set on the Panda is refused before anything compiles.
+    assert cli.main(["montecarlo", "--robot", "panda", "--plant-set", "akb",
+                     "--out", str(tmp_path / "y")]) == 2
+    err = capsys.readouterr().err
+    assert "PUMA 560" in err and "'panda'" in err
+    assert not (tmp_path / "y" / "manifest.json").exists()
+    with pytest.raises(SystemExit):
+        cli.build_parser().parse_args(["montecarlo", "--plant-set", "lee"])
+    panda = S.load(robot="panda", overrides=OVERRIDES)
+    with pytest.raises(S.ConfigError, match="PUMA 560"):
+        montecarlo.run(panda, perturb.Spec(plant_set="akb"), 2, 0, tmp_path / "z",
+                       progress=False)
+
+
+def test_plant_set_short_monte_carlo(scn):
+    """Two samples of the batched Monte Carlo program on the AKB plants (fast compile)."""
+    from conftest import fast_jit
+    spec = perturb.Spec(uncertainty=0.1, plant_set="akb")
+    one, cfg = montecarlo.sample_function(scn, spec, 3)
+    res = fast_jit(jax.vmap(one, in_axes=(0, None)))(jnp.arange(2),
+                                                      montecarlo.scenario_arrays(scn))
+    assert np.all((np.asarray(res["status"]) & cfg.stop_mask) == 0)
+    assert np.all(np.isfinite(np.asarray(res["m_z_sup"])))
+    assert np.all(np.abs(np.asarray(res["plant_mass"])[:, 1] / 17.4 - 1) <= 0.1 + 1e-12)
