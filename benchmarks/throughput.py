@@ -221,8 +221,16 @@ def run_worker(spec, impl_root=None, flags="", devices=1, timeout=None):
     env["XLA_FLAGS"] = " ".join(parts)
     spec = dict(spec, devices=devices)
     cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", json.dumps(spec)]
-    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout,
-                          cwd=tempfile.gettempdir())
+    try:
+        proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout,
+                              cwd=tempfile.gettempdir())
+    except subprocess.TimeoutExpired as e:
+        # A hung worker (seen: jaxlib's batched LAPACK eigvalsh deadlocking with 2 host
+        # devices) must not stall the whole run: keep what it finished.
+        stdout = e.stdout.decode() if isinstance(e.stdout, bytes) else (e.stdout or "")
+        print(f"  worker timed out after {timeout} s", file=sys.stderr)
+        return [json.loads(line[7:]) for line in stdout.splitlines()
+                if line.startswith("RESULT ")]
     out = [json.loads(line[7:]) for line in proc.stdout.splitlines()
            if line.startswith("RESULT ")]
     if proc.returncode != 0:
@@ -337,11 +345,15 @@ def main(argv=None):
     ap.add_argument("--ab", default=None, metavar="REV",
                     help="only a same-run A/B: REV (or a folder holding a jaxrobust/ tree) against "
                          "the working tree, interleaved")
-    ap.add_argument("--batches", default="256", help="--ab: comma-separated batch sizes")
+    ap.add_argument("--batches", default=None,
+                    help="comma-separated batch sizes (--ab: default 256; full run: replaces "
+                         "its list)")
     ap.add_argument("--controls", default="continuous,zoh", help="--ab: control laws")
     ap.add_argument("--steps", type=int, default=None, help="--ab: steps per timed run")
     ap.add_argument("--flags", default="", help="--ab: XLA_FLAGS for both sides")
     ap.add_argument("--devices", type=int, default=1, help="--ab: host devices for both sides")
+    ap.add_argument("--timeout", type=float, default=None,
+                    help="seconds per worker subprocess (a hung one is killed; default none)")
     ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.worker:
@@ -352,6 +364,8 @@ def main(argv=None):
 
     quick = args.quick
     batches = [1, 1024] if quick else [1, 64, 1024, 4096]
+    if args.batches:
+        batches = [int(b) for b in args.batches.split(",")]
     dtypes = ["float64"] if quick else ["float64", "float32"]
     budget = 2e5 if quick else 2e6
     repeats = 2 if quick else 3
@@ -375,7 +389,7 @@ def main(argv=None):
             t0 = time.perf_counter()
             print(f"[{args.compare_rev}] default flags ...", flush=True)
             report["jax"][f"rev {args.compare_rev}, default flags, 1 device"] = run_worker(
-                dict(cases=base_cases, repeats=repeats), impl_root=tmp)
+                dict(cases=base_cases, repeats=repeats), impl_root=tmp, timeout=args.timeout)
             print(f"  {time.perf_counter() - t0:.0f} s", flush=True)
         for name, root, flags, dev in configs:
             label = f"{name}, {'tuned flags' if flags else 'default flags'}, {dev} device" + (
@@ -387,7 +401,8 @@ def main(argv=None):
             t0 = time.perf_counter()
             print(f"[{label}] ...", flush=True)
             report["jax"][label] = run_worker(dict(cases=spec_cases, repeats=repeats),
-                                              impl_root=root, flags=flags, devices=dev)
+                                              impl_root=root, flags=flags, devices=dev,
+                                              timeout=args.timeout)
             for r in report["jax"][label]:
                 print(f"  B={r['batch']:5d} {r['dtype']} {r['control']:10s} "
                       f"{r['sample_steps_per_s']:12,.0f} /s  compile {r['compile_s']:5.1f} s",
@@ -401,13 +416,13 @@ def main(argv=None):
     report["horizon"] = run_worker(
         dict(cases=hz, repeats=repeats,
              flops_per_step=dict(batch=64, dtype="float64", control="continuous")),
-        flags=TUNED_FLAGS)
+        flags=TUNED_FLAGS, timeout=args.timeout)
     report["matmul_peak"] = matmul_peak(2048 if quick else 4096)
     if not args.no_memory:
         mem = dict(chunk=4096, chunks=2 if quick else 3, steps=100 if quick else 500)
         print("[memory] ...", flush=True)
         report["memory"] = run_worker(dict(cases=[], repeats=1, memory=mem), flags=TUNED_FLAGS,
-                                      devices=2)
+                                      devices=2, timeout=args.timeout)
     if not args.no_peers:
         print("[peers] ...", flush=True)
         report["peers"] = peers(steps_check=200, steps_time=50 if quick else 200,
@@ -424,7 +439,7 @@ def main(argv=None):
 
 def ab(args):
     """Same-run A/B: for each case, REV then the working tree, each in a fresh subprocess."""
-    batches = [int(b) for b in args.batches.split(",")]
+    batches = [int(b) for b in (args.batches or "256").split(",")]
     controls = args.controls.split(",")
     print(f"machine: {machine()}", flush=True)
     rows = []
@@ -440,7 +455,8 @@ def ab(args):
                 for label, root in ((args.ab, tmp), ("worktree", None)):
                     load0 = os.getloadavg()[0]
                     r = run_worker(dict(cases=[case], repeats=3), impl_root=root,
-                                   flags=args.flags, devices=args.devices)
+                                   flags=args.flags, devices=args.devices,
+                                   timeout=args.timeout)
                     if not r:
                         continue
                     r = r[0]
