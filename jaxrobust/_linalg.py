@@ -156,3 +156,37 @@ def materialize(tree):
     """
     return jax.tree_util.tree_map(lambda x: x / jnp.where(x == x, 1.0, 2.0).astype(x.dtype),
                                   tree)
+
+
+def eigvalsh_jacobi(A, sweeps: int = 8):
+    """Eigenvalues (unsorted) of a small symmetric ``(n, n)`` matrix by cyclic Jacobi
+    rotations, without LAPACK.
+
+    XLA:CPU's batched LAPACK ``eigvalsh`` (``lapack_dsyevd_ffi``, which splits the batch
+    over a thread pool) deadlocked at random when two host devices ran it at the same
+    time (gdb: both device threads waiting on its ``BlockingCounter``); this is plain
+    arithmetic. Each sweep zeroes every off-diagonal entry once (the rotation of
+    Numerical Recipes 11.1); convergence is quadratic, so 8 sweeps leave the
+    off-diagonal at round-off for the 3x3 to 7x7 matrices used here.
+    """
+    n = A.shape[-1]
+    tiny = jnp.finfo(A.dtype).tiny
+
+    def sweep(_, A):
+        for p in range(n - 1):
+            for q in range(p + 1, n):
+                apq, app, aqq = A[p, q], A[p, p], A[q, q]
+                nz = jnp.abs(apq) > tiny
+                theta = (aqq - app) / (2.0 * jnp.where(nz, apq, 1.0))
+                t = jnp.where(theta >= 0, 1.0, -1.0) / (jnp.abs(theta)
+                                                       + jnp.sqrt(theta * theta + 1.0))
+                t = jnp.where(nz, t, 0.0)
+                c = 1.0 / jnp.sqrt(t * t + 1.0)
+                s = t * c
+                rp, rq = A[p, :], A[q, :]
+                A = A.at[p, :].set(c * rp - s * rq).at[q, :].set(s * rp + c * rq)
+                cp, cq = A[:, p], A[:, q]
+                A = A.at[:, p].set(c * cp - s * cq).at[:, q].set(s * cp + c * cq)
+        return A
+
+    return jnp.diagonal(jax.lax.fori_loop(0, sweeps, sweep, A))

@@ -421,7 +421,7 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
         # Kinematic health at trace points only (an eigen-decomposition per step is costly).
         q = state[0][0]
         J = kinematics.jacobian(plant, q)[: ctrl.m]
-        sig = jnp.sqrt(jnp.maximum(jnp.linalg.eigvalsh(la.mmT(J, J))[0], 0.0))
+        sig = jnp.sqrt(jnp.maximum(jnp.min(la.eigvalsh_jacobi(la.mmT(J, J))), 0.0))
         manip = kinematics.manipulability(J)
         status = state[3]
         running = (status & cfg.stop_mask) == 0

@@ -242,3 +242,4 @@ def test_error_kinematics_19():
             assert np.max(np.abs(np.asarray(bad - fd))) > 1e-4
             n_checked += 1
     assert n_checked >= 20
+
