@@ -529,6 +529,8 @@ def main(args, scn: S.Scenario) -> int:
     res = tune(scn, spec, iterations=args.iterations, batch=args.batch, seed=args.seed,
                lr=args.lr, gradient=args.gradient, progress=not args.no_progress)
     wall = time.perf_counter() - t0
+    print(f"gradient-free baseline: random search at the same {res.history['rollouts']} "
+          "rollouts ...", flush=True)
     rs_gains, rs_hist = random_search(scn, spec, res.history["rollouts"], batch=args.batch,
                                       seed=args.seed)
     test_seed, test_size = args.seed + 2, max(args.batch, 16)
@@ -536,12 +538,16 @@ def main(args, scn: S.Scenario) -> int:
     after = evaluate(scn, spec, res.gains, test_seed, test_size)
     baseline = evaluate(scn, spec, rs_gains, test_seed, test_size)
     out.mkdir(parents=True, exist_ok=True)
+    print(f"held-out test batch through the Monte Carlo engine, before and after "
+          f"({test_size} samples each) ...", flush=True)
     t_mc = time.perf_counter()
     mc = test_monte_carlo(scn, spec, {"before": scn.gains, "after": res.gains}, test_seed,
                           test_size, out)
     mc_s = time.perf_counter() - t_mc
     diag = None
     if not args.no_grad_diagnostic:
+        print("gradient norm vs horizon (forward-mode sensitivities, one more compile) ...",
+              flush=True)
         t_d = time.perf_counter()
         diag = gradient_vs_horizon(scn, spec, {"before": scn.gains, "after": res.gains},
                                    seed=args.seed)
