@@ -150,13 +150,9 @@ def cmd_selfmotion(args) -> int:
     extra = {"controller": {"task": task, "criteria": ["manipulability", "joint_limits"]},
              "gains": {"k": args.k, "weights": [0.5, 0.5]}}
     if robot == "panda" and args.q3 is not None:
-        # Start with the elbow turned towards joint 3's limit (the pose, and so the task,
-        # moves with it): there the criteria have work to do; at Franka's ready pose the
-        # arm is already mid-range and well conditioned.
-        from jaxrobust.robots.panda import Q_READY
-        q0 = np.degrees(Q_READY).tolist()
-        q0[2] = args.q3
-        extra["initial"] = {"q_guess": q0, "solve_ik": False}
+        # Start with joint 3 turned towards its limit: there the criteria have work to do.
+        from jaxrobust.scenario import panda_joint3_start
+        extra["initial"] = panda_joint3_start(args.q3)
     if robot == "puma560" and task == "position":
         # With no tool the PUMA's task point is its wrist centre, and the position task's
         # null space is the wrist alone; a 0.1 m tool couples the whole arm into it.

@@ -579,6 +579,21 @@ def render_report(scn, s, cfg) -> str:
     return "\n".join(lines)
 
 
+def command_spec(scn: S.Scenario, uncertainty: float, plant_set: str | None = None):
+    """A command's perturbation spec: the scenario's ``[perturbation]`` table at the
+    ``--uncertainty`` level (``plant_set``, e.g. ``--plant-set``, overriding its key),
+    checked against the robot. A bad value is a ``ConfigError`` naming the field."""
+    pert = dict(scn.config.get("perturbation", {}))
+    if plant_set is not None:
+        pert["plant_set"] = plant_set
+    try:
+        spec = perturb.spec_from_dict(pert, uncertainty)
+        perturb.check(spec, scn.model)
+    except ValueError as e:
+        raise S.ConfigError(str(e)) from None
+    return spec
+
+
 def main(args, scn: S.Scenario) -> int:
     """The ``jaxrobust montecarlo`` command."""
     for name, val, ok, allowed in (
@@ -590,14 +605,7 @@ def main(args, scn: S.Scenario) -> int:
     ):
         if not ok or (isinstance(val, float) and not np.isfinite(val)):
             raise S.ConfigError(f"{name} = {val} is not allowed; expected {allowed}")
-    pert = dict(scn.config.get("perturbation", {}))
-    if getattr(args, "plant_set", None) is not None:  # --plant-set overrides the file
-        pert["plant_set"] = args.plant_set
-    try:
-        spec = perturb.spec_from_dict(pert, args.uncertainty)
-        perturb.check(spec, scn.model)
-    except ValueError as e:
-        raise S.ConfigError(str(e)) from None
+    spec = command_spec(scn, args.uncertainty, getattr(args, "plant_set", None))
     out = Path(args.out)
     print(f"Monte Carlo: {args.samples} samples of {scn.model.name} ({scn.controller.task} task), "
           f"plant set {spec.plant_set}, uncertainty {args.uncertainty:.0%}, seed {args.seed}, "

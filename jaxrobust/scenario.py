@@ -566,6 +566,17 @@ def load(path=None, robot: str | None = None, overrides: dict | None = None,
     return scn
 
 
+def panda_joint3_start(q3_deg: float) -> dict:
+    """An ``[initial]`` table starting the Panda at Franka's ready pose with joint 3 at
+    ``q3_deg`` (no IK: the task's start pose moves with it). At the ready pose the arm is
+    mid-range and well conditioned, so the self-motion criteria have nothing to do; at
+    140 deg joint 3 is 26 deg from its limit (``selfmotion --q3``, the weights sweep)."""
+    from jaxrobust.robots.panda import Q_READY
+    q0 = np.degrees(Q_READY).tolist()
+    q0[2] = float(q3_deg)
+    return {"q_guess": q0, "solve_ik": False}
+
+
 RK4_STABILITY_LIMIT = 2.785  # classical RK4 on the negative real axis: dt * lambda < 2.785
 
 

@@ -196,7 +196,7 @@ def loss_function(scn: S.Scenario, base: ctl.Gains, mask: Params, obj: Objective
 GRADIENT_MODES = ("forward", "reverse")
 
 
-def value_and_grad(loss, mask: Params, mode: str = "forward"):
+def value_and_grad(loss, mask: Params, mode: str = "reverse"):
     """``(p, batch) -> ((loss, aux), grad)`` of ``loss`` w.r.t. the tuned entries of ``p``
     (frozen entries get exactly 0).
 
@@ -318,9 +318,10 @@ class TuneResult(NamedTuple):
 def tune(scn: S.Scenario, spec: perturb.Spec, *, iterations: int = 40, batch: int = 16,
          val_batch: int | None = None, seed: int = 0, lr: float = 0.05,
          freeze=DEFAULT_FROZEN, obj: Objective = Objective(), patience: int = 10,
-         gradient: str = "forward", progress: bool = True) -> TuneResult:
+         gradient: str = "reverse", progress: bool = True) -> TuneResult:
     """Adam on the log-gains over a training batch, early-stopped on a validation batch.
-    ``gradient``: ``"forward"`` or ``"reverse"`` mode (:func:`value_and_grad`)."""
+    ``gradient``: ``"reverse"`` (default, as the CLI) or ``"forward"`` mode
+    (:func:`value_and_grad`)."""
     if iterations < 1 or batch < 1:
         raise S.ConfigError("iterations and batch must be integers >= 1")
     cfg = dataclasses.replace(scn.rollout, traces="none", checkpoint=gradient == "reverse")
@@ -507,7 +508,7 @@ def gains_toml(g: ctl.Gains) -> str:
 
 def main(args, scn: S.Scenario) -> int:
     """The ``jaxrobust tune`` command."""
-    from jaxrobust import io, plots
+    from jaxrobust import io, montecarlo, plots
     for name, val, ok, allowed in (
         ("--iterations", args.iterations, args.iterations >= 1, "an integer >= 1"),
         ("--batch", args.batch, args.batch >= 1, "an integer >= 1"),
@@ -517,11 +518,7 @@ def main(args, scn: S.Scenario) -> int:
     ):
         if not ok:
             raise S.ConfigError(f"{name} = {val} is not allowed; expected {allowed}")
-    try:
-        spec = perturb.spec_from_dict(scn.config.get("perturbation", {}), args.uncertainty)
-        perturb.check(spec, scn.model)
-    except ValueError as e:
-        raise S.ConfigError(str(e)) from None
+    spec = montecarlo.command_spec(scn, args.uncertainty)
     out = Path(args.out)
     print(f"tuning {scn.model.name} gains: {args.iterations} iterations, batch {args.batch}, "
           f"uncertainty {args.uncertainty:.0%} -> {out}", flush=True)

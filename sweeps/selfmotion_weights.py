@@ -2,22 +2,18 @@
 
 from pathlib import Path
 
-import numpy as np
 from _cli import parse
 
 from jaxrobust import plots
-from jaxrobust.robots.panda import Q_READY
+from jaxrobust.scenario import panda_joint3_start
 from jaxrobust.sweep import run_sweep
 
 args = parse(__doc__, samples=16)
 w1 = [0.0, 0.25, 0.5, 0.75, 1.0]
-# As `jaxrobust selfmotion` does: start with joint 3 at 140 deg, 26 deg from its limit
-# (at Franka's ready pose the arm is mid-range and the criteria have nothing to do).
-q0 = np.degrees(Q_READY).tolist()
-q0[2] = 140.0
+# As `jaxrobust selfmotion` does: joint 3 starts at 140 deg, 26 deg from its limit.
 points = [{"label": w, "overrides": {
     "controller": {"criteria": ["manipulability", "joint_limits"]},
-    "initial": {"q_guess": q0, "solve_ik": False},
+    "initial": panda_joint3_start(140.0),
     "gains": {"k": 10.0, "weights": [w, 1.0 - w]}}} for w in w1]
 base = {**args.base, "simulation": {**args.base["simulation"], "dt": max(args.dt, 5e-4)}}
 cols = run_sweep("selfmotion_weights", points, samples=args.samples, seed=args.seed,

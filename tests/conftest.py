@@ -48,9 +48,14 @@ FAST_COMPILE = dict(
 )
 
 
+def fast_compiler_options():
+    """:data:`FAST_COMPILE` on the CPU (other backends do not take these options)."""
+    return FAST_COMPILE if jax.default_backend() == "cpu" else None
+
+
 def fast_jit(fun):
-    """``jax.jit`` with :data:`FAST_COMPILE` on the CPU."""
-    return jax.jit(fun, compiler_options=FAST_COMPILE if jax.default_backend() == "cpu" else None)
+    """``jax.jit`` with :func:`fast_compiler_options`."""
+    return jax.jit(fun, compiler_options=fast_compiler_options())
 
 
 @pytest.fixture

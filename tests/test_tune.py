@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import assert_close, fast_jit
+from conftest import assert_close, fast_compiler_options, fast_jit
 
 from jaxrobust import perturb, tune
 from jaxrobust import scenario as S
@@ -85,7 +85,7 @@ def test_gradient_vs_horizon_matches_finite_differences(setup):
     scn, spec, _, _, _ = setup
     f, mask = tune.horizon_cost_function(scn, spec, size=1)
     diag = tune.gradient_vs_horizon(scn, spec, {"paper": scn.gains}, size=1,
-                                    compiler_options=_fast_options())
+                                    compiler_options=fast_compiler_options())
     d = diag["paper"]
     p = tune.from_gains(scn.gains)
     J = fast_jit(lambda p_: f(p_)[0])
@@ -98,11 +98,6 @@ def test_gradient_vs_horizon_matches_finite_differences(setup):
     np.testing.assert_allclose(ad, fd, rtol=2e-4, atol=1e-8 * np.max(np.abs(fd)))
     assert np.all(np.asarray(d["grad_norm"]) >= np.abs(ad) * (1 - 1e-12))
     assert len(d["horizon_s"]) == scn.rollout.n_trace and d["horizon_s"][-1] <= 0.1 + 1e-12
-
-
-def _fast_options():
-    from conftest import FAST_COMPILE
-    return FAST_COMPILE if jax.default_backend() == "cpu" else None
 
 
 def test_tuner_lowers_validation_loss_and_keeps_frozen(setup):
