@@ -5,6 +5,16 @@ matrix products, which is slow; the same product written as broadcast
 multiply-and-sum fuses into one loop over the batch. Every helper here is
 written that way (no ``jnp.dot``/``einsum``/``linalg``), for one sample, and
 follows the dtype of its inputs.
+
+The hot path (kinematics, dynamics, the control law) goes one step further and
+works on *scalars*: a 3-vector is a tuple ``(x, y, z)`` of 0-d arrays, a
+rotation a tuple of its three column vectors, a symmetric 3x3 matrix the
+6-tuple ``(xx, yy, zz, xy, yz, xz)``, a small matrix a nested list. Under
+``vmap`` every scalar is one contiguous ``(batch,)`` array, so every operation
+is a plain SIMD loop over the batch, with no small minor axes, slices or
+reductions for XLA to lay out. :func:`vec3` / :func:`array3` convert at the
+boundaries, and :func:`materialize` marks the values that XLA must compute
+once rather than once per use.
 """
 
 from __future__ import annotations
@@ -63,31 +73,41 @@ def safe_norm(x, axis=-1):
     return jnp.where(nonzero, jnp.sqrt(jnp.where(nonzero, sq, 1.0)), 0.0)
 
 
+def safe_norm_seq(xs):
+    """:func:`safe_norm` of a sequence of scalars."""
+    sq = dotn(xs, xs)
+    nonzero = sq > 0
+    return jnp.where(nonzero, jnp.sqrt(jnp.where(nonzero, sq, 1.0)), 0.0)
+
+
 def cholesky(A):
     """Lower Cholesky factor of a small SPD matrix, unrolled over its static size.
 
-    Returns a nested list ``L[i][j]`` (``j <= i``) of scalars: the solves below
-    consume it directly, so no array is scattered into.
+    ``A`` is an ``(n, n)`` array or a nested list of scalars (only ``A[i][j]``,
+    ``j <= i``, is read). Returns a nested list ``L[i][j]`` (``j <= i``) of
+    scalars: the solves below consume it directly, so no array is scattered into.
+    Each entry is a division, which XLA computes once (see :func:`materialize`)
+    rather than re-deriving every earlier column inside each later one.
     """
-    n = A.shape[-1]
+    n = len(A)
     L = [[None] * n for _ in range(n)]
     for j in range(n):
-        s = A[j, j]
+        s = A[j][j]
         for k in range(j):
             s = s - L[j][k] * L[j][k]
         d = jnp.sqrt(s)
         L[j][j] = d
-        inv_d = 1.0 / d
         for i in range(j + 1, n):
-            s = A[i, j]
+            s = A[i][j]
             for k in range(j):
                 s = s - L[i][k] * L[j][k]
-            L[i][j] = s * inv_d
+            L[i][j] = s / d
     return L
 
 
-def cho_solve_factored(L, b):
-    """Solve ``L L^T x = b`` with ``L`` from :func:`cholesky`; ``b (n,)``."""
+def cho_solve_list(L, b):
+    """Solve ``L L^T x = b`` with ``L`` from :func:`cholesky`; ``b`` and the result are
+    sequences of ``n`` scalars."""
     n = len(L)
     y = [None] * n
     for i in range(n):
@@ -101,7 +121,12 @@ def cho_solve_factored(L, b):
         for k in range(i + 1, n):
             s = s - L[k][i] * x[k]
         x[i] = s / L[i][i]
-    return jnp.stack(x)
+    return x
+
+
+def cho_solve_factored(L, b):
+    """Solve ``L L^T x = b`` with ``L`` from :func:`cholesky`; ``b (n,)`` -> ``(n,)``."""
+    return jnp.stack(cho_solve_list(L, b))
 
 
 def solve_spd(A, b):
@@ -109,35 +134,7 @@ def solve_spd(A, b):
     return cho_solve_factored(cholesky(A), b)
 
 
-def solve(A, b):
-    """``A^{-1} b`` for a small general ``A (n, n)``; ``b (n,)`` or ``(n, k)``.
-
-    Gaussian elimination with partial pivoting, unrolled over the static size.
-    The pivot choice is a ``where`` on row swaps, so it stays branch-free under
-    ``vmap``.
-    """
-    n = A.shape[-1]
-    vec = b.ndim == 1
-    B = b[:, None] if vec else b
-    Ab = jnp.concatenate([A, B], axis=1)
-    for k in range(n):
-        # Partial pivoting: bring the largest |entry| of column k (rows >= k) to row k.
-        col = jnp.abs(Ab[k:, k])
-        p = jnp.argmax(col) + k
-        rows = jnp.arange(n)
-        perm = jnp.where(rows == k, p, jnp.where(rows == p, k, rows))
-        Ab = Ab[perm]
-        piv = Ab[k, k]
-        factors = Ab[k + 1 :, k] / piv
-        Ab = Ab.at[k + 1 :].add(-factors[:, None] * Ab[k][None, :])
-    X = [None] * n
-    for i in reversed(range(n)):
-        s = Ab[i, n:]
-        for j in range(i + 1, n):
-            s = s - Ab[i, j] * X[j]
-        X[i] = s / Ab[i, i]
-    X = jnp.stack(X)
-    return X[:, 0] if vec else X
+# ---- Scalar-level algebra (see the module docstring) -------------------------------------
 
 
 def materialize(tree):
@@ -190,3 +187,153 @@ def eigvalsh_jacobi(A, sweeps: int = 8):
         return A
 
     return jnp.diagonal(jax.lax.fori_loop(0, sweeps, sweep, A))
+
+
+def vec3(a):
+    """``(3,)`` array -> tuple of three scalars."""
+    return (a[0], a[1], a[2])
+
+
+def array3(v):
+    """Tuple of three scalars -> ``(3,)`` array."""
+    return jnp.stack(v)
+
+
+def columns(R):
+    """``(3, 3)`` array -> its columns as three 3-tuples."""
+    return tuple((R[0, k], R[1, k], R[2, k]) for k in range(3))
+
+
+def from_columns(cols):
+    """Three column 3-tuples -> ``(3, 3)`` array."""
+    return jnp.stack([jnp.stack(c) for c in cols], axis=-1)
+
+
+def add3(a, b):
+    return (a[0] + b[0], a[1] + b[1], a[2] + b[2])
+
+
+def sub3(a, b):
+    return (a[0] - b[0], a[1] - b[1], a[2] - b[2])
+
+
+def scale3(s, a):
+    return (s * a[0], s * a[1], s * a[2])
+
+
+def dot3(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def dotn(a, b):
+    """``sum_i a_i b_i`` of two equal-length sequences of scalars."""
+    s = a[0] * b[0]
+    for x, y in zip(a[1:], b[1:], strict=True):
+        s = s + x * y
+    return s
+
+
+def cross3(a, b):
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def rotate3(R, x):
+    """``R x`` for ``R`` as column 3-tuples: ``x0 R[:, 0] + x1 R[:, 1] + x2 R[:, 2]``."""
+    X, Y, Z = R
+    return tuple(X[i] * x[0] + Y[i] * x[1] + Z[i] * x[2] for i in range(3))
+
+
+def sym3(A):
+    """``(3, 3)`` symmetric array -> ``(xx, yy, zz, xy, yz, xz)``."""
+    return (A[0, 0], A[1, 1], A[2, 2], A[0, 1], A[1, 2], A[0, 2])
+
+
+def sym_mv3(S, x):
+    """``S x`` for a symmetric ``S = (xx, yy, zz, xy, yz, xz)``."""
+    xx, yy, zz, xy, yz, xz = S
+    return (xx * x[0] + xy * x[1] + xz * x[2],
+            xy * x[0] + yy * x[1] + yz * x[2],
+            xz * x[0] + yz * x[1] + zz * x[2])
+
+
+def congruence3(R, S):
+    """``R S R^T`` of a symmetric ``S`` (6-tuple) by a rotation given as columns."""
+    xx, yy, zz, xy, yz, xz = S
+    # Column b of R S is R (column b of S).
+    RS = [rotate3(R, c) for c in ((xx, xy, xz), (xy, yy, yz), (xz, yz, zz))]
+    X, Y, Z = R
+
+    def entry(i, j):  # (R S R^T)_ij = sum_b (R S)_ib R_jb
+        return RS[0][i] * X[j] + RS[1][i] * Y[j] + RS[2][i] * Z[j]
+
+    return (entry(0, 0), entry(1, 1), entry(2, 2), entry(0, 1), entry(1, 2), entry(0, 2))
+
+
+def eigvalsh_sym(A, sweeps: int = 6):
+    """Eigenvalues (unsorted) of a small symmetric matrix given as a nested list
+    ``A[i][j]`` of scalars (both triangles), by cyclic Jacobi rotations.
+
+    The scalar form of :func:`eigvalsh_jacobi` (the same rotations, Numerical Recipes
+    11.1), for the hot path: every entry is one batch vector. Convergence is
+    quadratic; 6 sweeps leave the off-diagonal at round-off for the 3x3 to 7x7
+    Gram matrices ``J J^T`` of the rollout's singularity check (tested against
+    LAPACK).
+    """
+    n = len(A)
+    tiny = jnp.finfo(jnp.result_type(A[0][0])).tiny
+    A = [[A[i][j] for j in range(n)] for i in range(n)]
+
+    def sweep(_, A):
+        A = [list(r) for r in A]
+        for p in range(n - 1):
+            for q in range(p + 1, n):
+                apq, app, aqq = A[p][q], A[p][p], A[q][q]
+                nz = jnp.abs(apq) > tiny
+                theta = (aqq - app) / (2.0 * jnp.where(nz, apq, 1.0))
+                t = jnp.where(theta >= 0, 1.0, -1.0) / (jnp.abs(theta)
+                                                       + jnp.sqrt(theta * theta + 1.0))
+                t = jnp.where(nz, t, 0.0)
+                c = 1.0 / jnp.sqrt(t * t + 1.0)
+                s = t * c
+                c, s = materialize((c, s))
+                rp, rq = A[p], A[q]
+                A[p] = [c * x - s * y for x, y in zip(rp, rq, strict=True)]
+                A[q] = [s * x + c * y for x, y in zip(rp, rq, strict=True)]
+                for r in range(n):
+                    x, y = A[r][p], A[r][q]
+                    A[r][p], A[r][q] = c * x - s * y, s * x + c * y
+                # Every later rotation reads the two rows and columns just written.
+                rows = materialize((A[p], A[q], [A[r][p] for r in range(n)],
+                                    [A[r][q] for r in range(n)]))
+                A[p], A[q] = list(rows[0]), list(rows[1])
+                for r in range(n):
+                    A[r][p], A[r][q] = rows[2][r], rows[3][r]
+        return [tuple(r) for r in A]
+
+    A = jax.lax.fori_loop(0, sweeps, sweep, [tuple(r) for r in A])
+    return [A[i][i] for i in range(n)]
+
+
+def gram_lower(cols):
+    """Lower triangle ``A[a][b]`` (``b <= a``) of ``J J^T`` for ``J`` given as its columns
+    (a sequence of ``m``-tuples)."""
+    m = len(cols[0])
+    return [[dotn([c[a] for c in cols], [c[b] for c in cols]) for b in range(a + 1)]
+            for a in range(m)]
+
+
+def full_from_lower(A):
+    """Both triangles of a symmetric matrix given by its lower triangle (nested list)."""
+    n = len(A)
+    return [[A[i][j] if j <= i else A[j][i] for j in range(n)] for i in range(n)]
+
+
+def times_columns(cols, x):
+    """``J x`` (``m`` scalars) for ``J`` as ``n`` columns (``m``-tuples) and ``x`` ``n`` scalars."""
+    m = len(cols[0])
+    return [dotn([c[a] for c in cols], x) for a in range(m)]
+
+
+def transpose_times_columns(cols, y):
+    """``J^T y`` (``n`` scalars) for ``J`` as ``n`` columns and ``y`` ``m`` scalars."""
+    return [dotn(c, y) for c in cols]

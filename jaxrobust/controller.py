@@ -106,18 +106,17 @@ class ControllerConfig:
 
 
 class Reference(NamedTuple):
-    """Everything the law needs that depends on ``(q, phi_d, t)`` only."""
+    """Everything the law needs that depends on ``(q, phi_d, t)`` only (arrays)."""
 
     qd_r: jax.Array  # (n,) rad/s
     e_p: jax.Array  # (3,) m
     e_phi: jax.Array  # (4,) [e_eta, e_eps]
     g: jax.Array  # (n,) rad/s, auxiliary velocity of (44)
     J: jax.Array  # (m, n) task Jacobian
-    factor: list  # Cholesky factor of J J^T + lambda^2 I
 
 
 class Control(NamedTuple):
-    """One evaluation of the law at ``(t, q, qd, phi_d)``."""
+    """One evaluation of the law at ``(t, q, qd, phi_d)`` (arrays, for scripts and tests)."""
 
     tau: jax.Array  # (n,) N m
     e_p: jax.Array  # (3,) m
@@ -132,9 +131,145 @@ class Control(NamedTuple):
     J: jax.Array  # (m, n)
 
 
-def _pinv_apply(J, factor, v):
-    """``J^+ v = J^T (J J^T + lambda^2 I)^{-1} v`` with a precomputed factor."""
-    return la.vm(la.cho_solve_factored(factor, v), J)
+class Law(NamedTuple):
+    """One evaluation of (28) at scalar level (the closed loop's form, see
+    :mod:`jaxrobust._linalg`): vectors are lists of scalars, ``cols`` the task
+    Jacobian's ``n`` columns (``m``-tuples), ``factor`` the Cholesky factor of
+    ``J J^T + lambda^2 I``, ``chain`` the model's frames at ``q``."""
+
+    tau: list  # n, N m
+    e_p: tuple  # 3, m
+    e_phi: tuple  # 4, [e_eta, e_eps]
+    r_q: list  # n, rad/s
+    qd_r: list  # n, rad/s
+    qdd_r: list  # n, rad/s^2
+    W_hat: list  # n, N m
+    rho_q: jax.Array  # ()
+    g: list  # n, rad/s
+    cols: list
+    factor: list
+    chain: kinematics.Chain
+
+
+class Prepared(NamedTuple):
+    """The nominal model's constant parameters at scalar level (prepared once per rollout)."""
+
+    kin: kinematics.KinParams
+    dyn: dynamics.DynParams
+
+
+def prepare(model: Robot) -> Prepared:
+    return Prepared(kinematics.kin_params(model), dynamics.dyn_params(model))
+
+
+def _entries(x):
+    return [x[i] for i in range(len(x))]
+
+
+def _kinematic_terms(model: Robot, prep: Prepared, gains: Gains, cfg: ControllerConfig, traj,
+                     q, phi_d, t, e_ref, obstacles):
+    """``((J columns, v, g), (chain, e_p, e_phi))`` at ``(q, phi_d, t)``: what ``qd_r`` is
+    built from, ``v = [pd_d + K_p e_p; omega_d - K_o e_eps]`` (the stacked task velocity
+    of (23) with ``J_ex^# = J^+ diag(I, -I)`` folded in) and ``g`` of (44)."""
+    m = cfg.m
+    ch = kinematics.chain(model, q, prep.kin)
+    cols = [c[:m] for c in kinematics.jacobian_columns(ch, ch.ee_p)]
+    p_d, pd_d = trajectory_mod.velocity(traj, t)
+    e_p = la.sub3(la.vec3(p_d), ch.ee_p)
+    # R~ = R R_d^T, R given by its columns: R~_ij = sum_k R[k][i] R_d[j][k].
+    R_d = quat.to_matrix_entries(phi_d)
+    R = ch.ee_R
+    E = [[la.dotn([R[k][i] for k in range(3)], R_d[j]) for j in range(3)] for i in range(3)]
+    e_phi = quat.from_matrix_entries(la.materialize(E), e_ref)
+    # Each is read by many terms of the solve (and so is its derivative).
+    cols, e_p, e_phi = la.materialize((cols, e_p, e_phi))
+    v = [pd_d[i] + gains.K_p[i] * e_p[i] for i in range(3)]
+    if m == 6:
+        omega_d = traj.angular_velocity(t)
+        v += [omega_d[i] - gains.K_o[i] * e_phi[1 + i] for i in range(3)]
+    if cfg.criteria:
+        g = _entries(subtasks.auxiliary_velocity(
+            model, jnp.stack(list(q)), cfg.criteria, gains.weights, gains.k, task_rows=m,
+            obstacles=obstacles, adaptive_joint_limits=cfg.adaptive_joint_limits))
+    else:
+        g = [jnp.zeros_like(x) for x in q]
+    return (cols, la.materialize(v), g), (ch, e_p, e_phi)
+
+
+def _factor(cfg: ControllerConfig, cols):
+    """Cholesky factor of ``J J^T + lambda^2 I`` (nested list)."""
+    A = la.gram_lower(cols)
+    if cfg.damping:
+        A = [[x + cfg.damping**2 if a == b else x for b, x in enumerate(row)]
+             for a, row in enumerate(A)]
+    return la.cholesky(la.materialize(A))
+
+
+def law(model: Robot, prep: Prepared, gains: Gains, cfg: ControllerConfig, traj, t, q, qd,
+        phi_d, e_ref, obstacles=None) -> Law:
+    """The law (28) at one instant, at scalar level: ``q, qd`` ``n`` scalars, ``phi_d`` and
+    ``e_ref`` 4 scalars; ``model`` is the nominal robot the controller believes, ``prep``
+    its :func:`prepare`.
+
+    ``qd_r = g + J^T y`` with ``(J J^T + lambda^2 I) y = v - J g`` (that is, ``J^+ v + (I -
+    J^+ J) g``, one solve), and its exact time derivative along the motion from the
+    derivative of that system: with ``Jd, vd, gd`` the derivatives of ``J, v, g`` along
+    ``(qd, dphi_d/dt, 1)`` (one ``jax.jvp`` of the kinematics),
+
+        (J J^T + lambda^2 I) yd = vd - J gd - Jd qd_r - J (Jd^T y),
+        qdd_r = gd + Jd^T y + J^T yd,
+
+    so the factorisation is done once and differentiated by hand.
+    """
+    n = model.dof
+    dphi_d = quat.derivative_entries(phi_d, traj.angular_velocity(t))
+    (cols, v, g), (dcols, dv, dg), (ch, e_p, e_phi) = jax.jvp(
+        lambda q_, phi_, t_: _kinematic_terms(model, prep, gains, cfg, traj, q_, phi_, t_,
+                                              e_ref, obstacles),
+        (list(q), list(phi_d), t), (list(qd), list(dphi_d), jnp.ones_like(t)), has_aux=True)
+    factor = _factor(cfg, cols)
+    y = la.cho_solve_list(factor, [a - b for a, b in zip(v, la.times_columns(cols, g),
+                                                           strict=True)])
+    y = la.materialize(y)
+    qd_r = la.materialize([a + b for a, b in zip(g, la.transpose_times_columns(cols, y),
+                                                 strict=True)])
+    Jd_y = la.materialize(la.transpose_times_columns(dcols, y))
+    rhs = la.materialize([a - b - c - d for a, b, c, d in zip(
+        dv, la.times_columns(cols, dg), la.times_columns(dcols, qd_r),
+        la.times_columns(cols, Jd_y), strict=True)])
+    yd = la.materialize(la.cho_solve_list(factor, rhs))
+    JTyd = la.transpose_times_columns(cols, yd)
+    qdd_r = la.materialize([a + b + c for a, b, c in zip(dg, Jd_y, JTyd, strict=True)])
+    qd = list(qd)
+    r_q = [qd_r[j] - qd[j] for j in range(n)]
+    dp = prep.dyn
+    inert = dynamics.inertials(dp, ch)
+    W = dynamics.reference_torque_terms(dp, ch, inert, qd, qd_r, qdd_r)
+    F = dynamics.friction_terms(dp, qd)
+    W_hat = la.materialize([W[j] + F[j] for j in range(n)])
+    err = task_error_terms(cfg, e_p, e_phi)
+    rho = rho_q(gains, la.safe_norm_seq(r_q + err))
+    # J_ex^T [e_p; e_eps] with J_ex = diag(I, -I) J (pose) or J_p (position).
+    err_ex = list(e_p) + [-e for e in e_phi[1:]] if cfg.m == 6 else list(e_p)
+    tau = [W_hat[j] + gains.K_q[j] * r_q[j] + la.dotn(cols[j], err_ex) for j in range(n)]
+    if cfg.robust:
+        gain = rho**2 / (la.safe_norm_seq(r_q) * rho + gains.eps)
+        tau = [tau[j] + r_q[j] * gain for j in range(n)]
+    tau = la.materialize(tau)
+    return Law(tau, e_p, e_phi, r_q, qd_r, qdd_r, W_hat, rho, g, cols, factor, ch)
+
+
+def task_error_terms(cfg: ControllerConfig, e_p, e_phi) -> list:
+    """``[e_p; e_eps]`` (pose) or ``e_p`` (position), as scalars: ``z_q = [r_q; this]``."""
+    return list(e_p) + list(e_phi[1:]) if cfg.m == 6 else list(e_p)
+
+
+def subtask_error(c: Law, qd) -> list:
+    """The sub-task error (16) ``e_N = (I - J^+ J)(g - qd)``, ``n`` scalars."""
+    w = [a - b for a, b in zip(c.g, qd, strict=True)]
+    Pw = la.transpose_times_columns(c.cols, la.cho_solve_list(c.factor,
+                                                              la.times_columns(c.cols, w)))
+    return [a - b for a, b in zip(w, Pw, strict=True)]
 
 
 def reference(model: Robot, gains: Gains, cfg: ControllerConfig, traj, q, phi_d, t,
@@ -143,38 +278,15 @@ def reference(model: Robot, gains: Gains, cfg: ControllerConfig, traj, q, phi_d,
 
     ``e_ref (4,)``: the previous error quaternion, to keep ``e_phi``'s sign continuous.
     """
-    m = cfg.m
-    p, R = kinematics.forward(model, q)
-    J = kinematics.jacobian(model, q)[:m]
-    p_d, pd_d = trajectory_mod.velocity(traj, t)
-    e_p = p_d - p
-    R_d = quat.to_matrix(phi_d)
-    e_phi = quat.error(R, R_d, e_ref)
-    if m == 6:
-        omega_d = traj.angular_velocity(t)
-        v = jnp.concatenate([pd_d + gains.K_p * e_p, omega_d - gains.K_o * e_phi[1:]])
-    else:
-        v = pd_d + gains.K_p * e_p
-    A = la.mmT(J, J) + cfg.damping**2 * jnp.eye(m, dtype=J.dtype)
-    factor = la.cholesky(A)
-    g = subtasks.auxiliary_velocity(
-        model, q, cfg.criteria, gains.weights, gains.k, task_rows=m, obstacles=obstacles,
-        adaptive_joint_limits=cfg.adaptive_joint_limits,
-    )
-    # J^+ v + (I - J^+ J) g = g + J^+ (v - J g): one solve.
-    qd_r = g + _pinv_apply(J, factor, v - la.mv(J, g))
-    return Reference(qd_r, e_p, e_phi, g, J, factor)
-
-
-def task_error(cfg: ControllerConfig, e_p, e_phi):
-    """``[e_p; e_eps]`` (pose) or ``e_p`` (position)."""
-    return jnp.concatenate([e_p, e_phi[1:]]) if cfg.m == 6 else e_p
-
-
-def jex_transpose_error(cfg: ControllerConfig, J, e_p, e_phi):
-    """``J_ex^T [e_p; e_eps]`` with ``J_ex = diag(I, -I) J`` (pose) or ``J_p`` (position)."""
-    err = jnp.concatenate([e_p, -e_phi[1:]]) if cfg.m == 6 else e_p
-    return la.vm(err, J)
+    (cols, v, g), (_, e_p, e_phi) = _kinematic_terms(
+        model, prepare(model), gains, cfg, traj, _entries(q), _entries(phi_d), t,
+        _entries(e_ref), obstacles)
+    factor = _factor(cfg, cols)
+    y = la.cho_solve_list(factor, [a - b for a, b in zip(v, la.times_columns(cols, g),
+                                                           strict=True)])
+    qd_r = [a + b for a, b in zip(g, la.transpose_times_columns(cols, y), strict=True)]
+    J = jnp.stack([jnp.stack([c[a] for c in cols]) for a in range(cfg.m)])
+    return Reference(jnp.stack(qd_r), jnp.stack(e_p), jnp.stack(e_phi), jnp.stack(g), J)
 
 
 def rho_q(gains: Gains, z_norm):
@@ -184,27 +296,17 @@ def rho_q(gains: Gains, z_norm):
 
 def control(model: Robot, gains: Gains, cfg: ControllerConfig, traj, t, q, qd, phi_d, e_ref,
             obstacles=None) -> Control:
-    """The law (28) at one instant; ``model`` is the nominal robot the controller believes."""
-
-    def ref_fn(q_, phi_, t_):
-        r = reference(model, gains, cfg, traj, q_, phi_, t_, e_ref, obstacles)
-        return r.qd_r, r
-
-    dphi_d = quat.derivative(phi_d, traj.angular_velocity(t))
-    qd_r, qdd_r, ref = jax.jvp(ref_fn, (q, phi_d, t), (qd, dphi_d, jnp.ones_like(t)),
-                               has_aux=True)
-    r_q = qd_r - qd
-    W_hat = dynamics.reference_torque(model, q, qd, qd_r, qdd_r) + dynamics.friction(model, qd)
-    err = task_error(cfg, ref.e_p, ref.e_phi)
-    z = jnp.concatenate([r_q, err])
-    rho = rho_q(gains, la.safe_norm(z))
-    tau = W_hat + gains.K_q * r_q + jex_transpose_error(cfg, ref.J, ref.e_p, ref.e_phi)
-    if cfg.robust:
-        tau = tau + r_q * rho**2 / (la.safe_norm(r_q) * rho + gains.eps)
-    # Sub-task error (16): (I - J^+ J)(g - qd).
-    w = ref.g - qd
-    e_N = w - _pinv_apply(ref.J, ref.factor, la.mv(ref.J, w))
-    return Control(tau, ref.e_p, ref.e_phi, r_q, e_N, z, rho, W_hat, qd_r, qdd_r, ref.J)
+    """The law (28) at one instant (arrays in and out: :func:`law` packed);
+    ``model`` is the nominal robot the controller believes."""
+    qd_s = _entries(qd)
+    c = law(model, prepare(model), gains, cfg, traj, jnp.asarray(t), _entries(q), qd_s,
+            _entries(phi_d), _entries(e_ref), obstacles)
+    vec = lambda xs: jnp.stack(list(xs))
+    z = c.r_q + task_error_terms(cfg, c.e_p, c.e_phi)
+    J = jnp.stack([jnp.stack([col[a] for col in c.cols]) for a in range(cfg.m)])
+    return Control(vec(c.tau), vec(c.e_p), vec(c.e_phi), vec(c.r_q),
+                   vec(subtask_error(c, qd_s)), vec(z), c.rho_q, vec(c.W_hat), vec(c.qd_r),
+                   vec(c.qdd_r), J)
 
 
 def lyapunov(model: Robot, cfg: ControllerConfig, q, r_q, e_p, e_phi):

@@ -1,15 +1,20 @@
 """Rigid-body dynamics ``M(q) qdd + C(q, qd) qd + G(q) + F(qd) = tau`` of a :class:`Robot`.
 
 Algorithms, for one sample, unrolled over the static number of links in the
-world frame (every vector below is expressed in world coordinates):
+world frame (every vector below is expressed in world coordinates), written at
+scalar level (3-tuples, see :mod:`jaxrobust._linalg`) so that under ``vmap``
+each quantity is one contiguous batch array; each recursion's state is
+materialised once per link (:func:`jaxrobust._linalg.materialize`):
 
 * :func:`inverse_dynamics` is the recursive Newton-Euler algorithm (RNEA):
   velocities and accelerations outward, forces and moments inward, moments
   taken about each joint's axis point. Gravity enters as a base acceleration.
-* :func:`mass_matrix` is the composite form ``M = sum_i m_i Jv_i^T Jv_i +
-  Jw_i^T I_i Jw_i`` over the links' COM Jacobians (each a few broadcast
-  products, cheaper under ``vmap`` than a CRBA's spatial 6x6 chain), plus the
-  reflected rotor inertia on the diagonal.
+* :func:`mass_matrix` is the composite-rigid-body form (one column per joint:
+  the force and moment that a unit acceleration of that joint alone needs),
+  plus the reflected rotor inertia on the diagonal.
+* :func:`reference_torque` and :func:`coriolis_times` are one *bilinear*
+  Newton-Euler pass (:func:`newton_euler`) for the Christoffel product
+  ``C(q, x) y``.
 * :func:`forward_dynamics` solves ``M qdd = tau - h`` by an unrolled Cholesky
   factorisation; nothing is inverted.
 * :func:`coriolis_matrix` is the Christoffel form, so ``Mdot - 2C`` is skew;
@@ -22,72 +27,167 @@ Friction is kept apart (:func:`friction`), as is any external disturbance.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 
 from jaxrobust import _linalg as la
-from jaxrobust.kinematics import frames
+from jaxrobust import kinematics
 from jaxrobust.robots.model import Robot, link_inertials
 
 
-def _world_inertials(robot: Robot, f):
+class DynParams(NamedTuple):
+    """A robot's inertial and friction parameters at scalar level, prepared once outside
+    a loop (payload merged into the last link, :func:`~jaxrobust.robots.model.link_inertials`):
+    per link ``mass[i]`` kg, ``com[i]`` (3-tuple, m, link frame), ``inertia[i]`` (symmetric
+    6-tuple ``(xx, yy, zz, xy, yz, xz)``, kg m^2 about the COM, link frame),
+    ``armature[i]`` kg m^2; the friction law's coefficients per joint; ``gravity`` (3-tuple,
+    m/s^2, world frame)."""
+
+    mass: list
+    com: list
+    inertia: list
+    armature: list
+    viscous: list
+    coulomb_pos: list
+    coulomb_neg: list
+    coulomb_vs: list
+    phi1: list
+    phi2: list
+    phi3: list
+    gravity: tuple
+
+
+def dyn_params(robot: Robot) -> DynParams:
+    """:class:`DynParams` of ``robot``."""
+    n = robot.dof
     mass, com, inertia = link_inertials(robot)
-    c = f.p + jnp.sum(f.R * com[:, None, :], axis=-1)  # (n, 3) COM positions
-    # R I R^T for each link, written as broadcasts.
-    RI = jnp.sum(f.R[:, :, :, None] * inertia[:, None, :, :], axis=2)
-    Iw = jnp.sum(RI[:, :, None, :] * f.R[:, None, :, :], axis=-1)
-    return (mass, *la.materialize((c, Iw)))
+    per = lambda x: [x[i] for i in range(n)]
+    return DynParams(per(mass), [la.vec3(com[i]) for i in range(n)],
+                     [la.sym3(inertia[i]) for i in range(n)], per(robot.armature),
+                     per(robot.viscous), per(robot.coulomb_pos), per(robot.coulomb_neg),
+                     per(robot.coulomb_vs), per(robot.sigmoid_phi1), per(robot.sigmoid_phi2),
+                     per(robot.sigmoid_phi3), la.vec3(robot.gravity))
 
 
-def _rnea(f, mass, c, Iw, qd, qdd, gravity):
-    """Newton-Euler pass over precomputed frames and world inertials; no armature.
+class Inertials(NamedTuple):
+    """World-frame inertial data of every link (scalar level): ``mass[i]``, the COM
+    ``c[i]`` (3-tuple, m) and ``I[i]`` (symmetric 6-tuple, kg m^2 about the COM)."""
 
-    ``gravity (3,)`` enters as a base acceleration ``-gravity`` (zero for a
-    velocity-product-only pass)."""
-    n = qd.shape[0]
-    z, s = f.axis, f.axis_point
-    w = jnp.zeros(3, qd.dtype)
-    wd = jnp.zeros(3, qd.dtype)
-    a = -gravity  # acceleration of the previous body's reference point
-    ref = s[0]  # any point of the (fixed) base: its acceleration is -gravity
+    mass: list
+    c: list
+    I: list
+
+
+def inertials(dp: DynParams, ch: kinematics.Chain) -> Inertials:
+    """The links' masses, COMs and inertia tensors in the world frame
+    (materialised: every Newton-Euler and mass-matrix term reads them)."""
+    c, I = [], []
+    for i in range(len(dp.mass)):
+        c.append(la.add3(ch.p[i], la.rotate3(ch.R[i], dp.com[i])))
+        I.append(la.congruence3(ch.R[i], dp.inertia[i]))
+    return Inertials(list(dp.mass), *la.materialize((c, I)))
+
+
+def _sym_product(op, x, y, same):
+    """The symmetric bilinear form of a quadratic ``op``: ``op(x, x)`` when ``same``,
+    else ``(op(x, y) + op(y, x)) / 2``."""
+    if same:
+        return op(x, x)
+    return la.scale3(0.5, la.add3(op(x, y), op(y, x)))
+
+
+def newton_euler(ch: kinematics.Chain, inert: Inertials, x, y, ydd, gravity):
+    """Newton-Euler over precomputed frames and inertials, no armature: ``n`` scalars
+
+        ``M(q) ydd + Gamma(x, y) + G(q)``  (``G`` only if ``gravity`` (3 scalars) is not None),
+
+    with ``Gamma(x, y) = C(q, x) y`` the Christoffel velocity product, a symmetric
+    bilinear form whose diagonal ``Gamma(x, x) = C(q, x) x`` is what the classical
+    RNEA computes. Each velocity product of the classical pass (``w x (w x r)``,
+    ``w x I w``, ``w x z qd_i``) is replaced by its symmetrised bilinear form in the
+    angular velocities of ``x`` and of ``y``: this equals the polarisation
+    ``[RNEA(x + y) - RNEA(x) - RNEA(y)] / 2``, in one pass (Niemeyer & Slotine's
+    modified Newton-Euler for the Slotine-Li law). Passing the same object for ``x``
+    and ``y`` gives the classical RNEA.
+
+    Velocities and accelerations go outward, forces and moments inward; moments
+    are taken about each joint's axis point, gravity enters as the base
+    acceleration ``-gravity``.
+    """
+    n = len(ch.axis)
+    same = y is x
+    z, s = ch.axis, ch.axis_point
+    zero = jnp.zeros_like(x[0])
+    wx = wy = wd = (zero, zero, zero)
+    # Acceleration of the previous body's reference point; every base point moves
+    # at -gravity.
+    a = (zero, zero, zero) if gravity is None else la.scale3(-1.0, la.vec3(gravity))
+    ref = s[0]
     forces, moments = [], []
+
+    def transport(a, wd, wx, wy, r):  # a + wd x r + Sym[wx x (wy x r)]
+        centripetal = _sym_product(lambda u, v: la.cross3(u, la.cross3(v, r)), wx, wy, same)
+        return la.add3(a, la.add3(la.cross3(wd, r), centripetal))
+
     for i in range(n):
-        # Acceleration of the joint's axis point, a point of the previous body.
-        r = s[i] - ref
-        a = a + la.cross(wd, r) + la.cross(w, la.cross(w, r))
-        w_new = w + z[i] * qd[i]
-        wd = wd + z[i] * qdd[i] + la.cross(w, z[i] * qd[i])
-        w = w_new
-        r = c[i] - s[i]
-        a = a + la.cross(wd, r) + la.cross(w, la.cross(w, r))  # now the COM's
-        ref = c[i]
-        w, wd, a = la.materialize((w, wd, a))  # the recursion's state: computed once
-        forces.append(mass[i] * a)
-        moments.append(la.mv(Iw[i], wd) + la.cross(w, la.mv(Iw[i], w)))
+        # Acceleration of joint i's axis point, a point of the previous body.
+        a = transport(a, wd, wx, wy, la.sub3(s[i], ref))
+        zx, zy = la.scale3(x[i], z[i]), la.scale3(y[i], z[i])
+        # wd + z ydd_i + Sym[w x z qd_i]
+        spin = la.cross3(wx, zx) if same else la.scale3(
+            0.5, la.add3(la.cross3(wx, zy), la.cross3(wy, zx)))
+        wd = la.add3(la.add3(wd, la.scale3(ydd[i], z[i])), spin)
+        wx = la.add3(wx, zx)
+        wy = wx if same else la.add3(wy, zy)
+        r = la.sub3(inert.c[i], s[i])
+        a = transport(a, wd, wx, wy, r)  # now the COM's
+        ref = inert.c[i]
+        # The recursion's state feeds every later link: computed once.
+        wx, wy, wd, a = la.materialize((wx, wy, wd, a))
+        if same:
+            wy = wx
+        Ii = inert.I[i]
+        gyro = _sym_product(lambda u, v, Ii=Ii: la.cross3(u, la.sym_mv3(Ii, v)), wx, wy, same)
+        forces.append(la.scale3(inert.mass[i], a))
+        moments.append(la.add3(la.sym_mv3(Ii, wd), gyro))
     tau = [None] * n
-    f_next = jnp.zeros(3, qd.dtype)
-    n_next = jnp.zeros(3, qd.dtype)  # moment about the next joint's axis point
+    f_next = n_next = None
     for i in reversed(range(n)):
-        f_i = forces[i] + f_next
-        n_i = moments[i] + la.cross(c[i] - s[i], forces[i]) + n_next
-        if i + 1 < n:
-            n_i = n_i + la.cross(s[i + 1] - s[i], f_next)
+        n_i = la.add3(moments[i], la.cross3(la.sub3(inert.c[i], s[i]), forces[i]))
+        f_i = forces[i]
+        if f_next is not None:
+            f_i = la.add3(f_i, f_next)
+            n_i = la.add3(la.add3(n_i, n_next), la.cross3(la.sub3(s[i + 1], s[i]), f_next))
         f_i, n_i = la.materialize((f_i, n_i))
-        tau[i] = la.dot(z[i], n_i)
+        tau[i] = la.dot3(z[i], n_i)
         f_next, n_next = f_i, n_i
-    return jnp.stack(tau)
+    return tau
 
 
 def _setup(robot: Robot, q):
-    f = frames(robot, q)
-    return (f, *_world_inertials(robot, f))
+    ch = kinematics.chain(robot, q)
+    dp = dyn_params(robot)
+    return ch, dp, inertials(dp, ch)
+
+
+def _vector(xs):
+    """Scalars -> ``(n,)`` array; materialised first, so that XLA never evaluates
+    ``n`` expression trees inside one concatenation."""
+    return jnp.stack(la.materialize(xs))
+
+
+def _entries(x):
+    return [x[i] for i in range(len(x))]
 
 
 def inverse_dynamics(robot: Robot, q, qd, qdd):
     """Joint torques ``M qdd + C qd + G`` ``(n,)`` N m (friction excluded) by RNEA."""
-    setup = _setup(robot, q)
-    g = robot.gravity.astype(q.dtype)
-    return _rnea(*setup, qd, qdd, g) + robot.armature * qdd
+    ch, dp, inert = _setup(robot, q)
+    qd, qdd = _entries(qd), _entries(qdd)
+    tau = newton_euler(ch, inert, qd, qd, qdd, dp.gravity)
+    return _vector([t + a * x for t, a, x in zip(tau, dp.armature, qdd, strict=True)])
 
 
 def reference_torque(robot: Robot, q, qd, qd_r, qdd_r):
@@ -98,19 +198,19 @@ def reference_torque(robot: Robot, q, qd, qd_r, qdd_r):
     is a symmetric bilinear form, and ``Gamma(x, x) = C(q, x) x`` is what a
     gravity-free RNEA returns, so by polarisation
 
-        W theta = [RNEA(qd + qd_r, 2 qdd_r) - RNEA(qd, 0) - RNEA(qd_r, 0)] / 2 + G(q):
+        W theta = [RNEA(qd + qd_r, 2 qdd_r) - RNEA(qd, 0) - RNEA(qd_r, 0)] / 2 + G(q),
 
-    four Newton-Euler passes over one set of frames, and no ``C`` is formed.
+    which :func:`newton_euler` evaluates in one pass (no ``C`` is formed).
     """
-    f, mass, c, Iw = _setup(robot, q)
-    zero = jnp.zeros_like(qd)
-    vel = jnp.stack([qd + qd_r, qd, qd_r, zero])
-    acc = jnp.stack([2.0 * qdd_r, zero, zero, zero])
-    grav = jnp.stack([0.0 * robot.gravity, 0.0 * robot.gravity, 0.0 * robot.gravity,
-                      robot.gravity]).astype(q.dtype)
-    passes = jax.vmap(lambda v, a, g: _rnea(f, mass, c, Iw, v, a, g))(vel, acc, grav)
-    weights = jnp.asarray([0.5, -0.5, -0.5, 1.0], q.dtype)
-    return jnp.sum(weights[:, None] * passes, axis=0) + robot.armature * qdd_r
+    ch, dp, inert = _setup(robot, q)
+    return _vector(reference_torque_terms(dp, ch, inert, _entries(qd), _entries(qd_r),
+                                          _entries(qdd_r)))
+
+
+def reference_torque_terms(dp: DynParams, ch, inert: Inertials, qd, qd_r, qdd_r):
+    """:func:`reference_torque` from the robot's frames ``ch`` and inertials, ``n`` scalars."""
+    W = newton_euler(ch, inert, qd, qd_r, qdd_r, dp.gravity)
+    return [W[i] + dp.armature[i] * qdd_r[i] for i in range(len(W))]
 
 
 def bias(robot: Robot, q, qd):
@@ -124,36 +224,96 @@ def gravity(robot: Robot, q):
     return inverse_dynamics(robot, q, z, z)
 
 
-def _composite_mass_matrix(robot, f, mass, c, Iw):
-    n = robot.dof
-    lower = jnp.tril(jnp.ones((n, n), c.dtype))  # [i, j] = 1 where joint j moves link i
-    # COM Jacobians: Jv[i, j] = z_j x (c_i - s_j), Jw[i, j] = z_j, for j <= i.
-    Jv = la.cross(f.axis[None, :, :], c[:, None, :] - f.axis_point[None, :, :]) * lower[..., None]
-    Jw = f.axis[None, :, :] * lower[..., None]
-    M_lin = jnp.sum(mass[:, None, None, None] * Jv[:, :, None, :] * Jv[:, None, :, :], axis=(0, 3))
-    IJw = jnp.sum(Iw[:, None, :, :] * Jw[:, :, None, :], axis=-1)  # [i, j] = I_i z_j
-    M_rot = jnp.sum(Jw[:, :, None, :] * IJw[:, None, :, :], axis=(0, 3))
-    return la.materialize(M_lin + M_rot + jnp.diag(robot.armature))
+def composite_mass_matrix(dp: DynParams, ch: kinematics.Chain, inert: Inertials):
+    """``M(q)`` as a nested list of scalars (both triangles), armature included.
+
+    Composite rigid bodies (CRBA), accumulated from the tip inward: subtree ``k``
+    (links ``k..n-1``) has mass ``m_k``, first moment ``h_k = sum m_i (c_i - s_k)`` and
+    inertia ``I_k`` about joint ``k``'s axis point ``s_k``; the subtree ``k + 1`` is
+    carried from ``s_{k+1}`` to ``s_k`` (``d = s_{k+1} - s_k``) by the parallel-axis
+    shift ``I += (2 h.d + m |d|^2) E - (h d^T + d h^T) - m d d^T``, ``h += m d``. A unit
+    acceleration of joint ``k`` alone turns the subtree rigidly about axis ``k``, which
+    takes the force ``F_k = z_k x h_k`` and the moment ``N_k = I_k z_k`` about ``s_k``;
+    joint ``j <= k`` carries ``M_jk = z_j . (N_k + (s_k - s_j) x F_k)``.
+    """
+    n = len(ch.axis)
+    z, s = ch.axis, ch.axis_point
+    M = [[None] * n for _ in range(n)]
+    m_c = h_c = I_c = None
+    for k in reversed(range(n)):
+        r = la.sub3(inert.c[k], s[k])
+        mk = inert.mass[k]
+        rr = la.dot3(r, r)
+        xx, yy, zz, xy, yz, xz = inert.I[k]
+        # The link about s_k: I_com + m (|r|^2 E - r r^T).
+        I = (xx + mk * (rr - r[0] * r[0]), yy + mk * (rr - r[1] * r[1]),
+             zz + mk * (rr - r[2] * r[2]), xy - mk * r[0] * r[1], yz - mk * r[1] * r[2],
+             xz - mk * r[0] * r[2])
+        h = la.scale3(mk, r)
+        m = mk
+        if m_c is not None:  # the subtree k + 1, from s_{k+1} to s_k
+            d = la.sub3(s[k + 1], s[k])
+            e = 2.0 * la.dot3(h_c, d) + m_c * la.dot3(d, d)
+
+            def hd(a, b, h_c=h_c, d=d, m_c=m_c):
+                return h_c[a] * d[b] + d[a] * h_c[b] + m_c * d[a] * d[b]
+
+            I = tuple(x + y for x, y in zip(I, (
+                I_c[0] + e - hd(0, 0), I_c[1] + e - hd(1, 1), I_c[2] + e - hd(2, 2),
+                I_c[3] - hd(0, 1), I_c[4] - hd(1, 2), I_c[5] - hd(0, 2)), strict=True))
+            h = la.add3(h, la.add3(h_c, la.scale3(m_c, d)))
+            m = m + m_c
+        m_c, h_c, I_c = la.materialize((m, h, I))  # the next subtree reads them
+        F = la.cross3(z[k], h_c)
+        N = la.sym_mv3(I_c, z[k])
+        F, N = la.materialize((F, N))  # read by every entry of column k
+        for j in range(k + 1):
+            moment = N if j == k else la.add3(N, la.cross3(la.sub3(s[k], s[j]), F))
+            M[j][k] = M[k][j] = la.dot3(z[j], moment)
+        M[k][k] = M[k][k] + dp.armature[k]
+    return M
 
 
 def mass_matrix(robot: Robot, q):
     """Joint-space inertia ``M(q)`` ``(n, n)`` kg m^2, armature included."""
-    return _composite_mass_matrix(robot, *_setup(robot, q))
+    ch, dp, inert = _setup(robot, q)
+    M = la.materialize(composite_mass_matrix(dp, ch, inert))
+    return jnp.stack([jnp.stack(row) for row in M])
 
 
 def friction(robot: Robot, qd):
     """Friction torque ``F(qd)`` ``(n,)`` N m (smoothed asymmetric Coulomb, viscous, sigmoid)."""
-    s = 0.5 * (1.0 + jnp.tanh(qd / robot.coulomb_vs))
-    coulomb = robot.coulomb_pos * s + robot.coulomb_neg * (1.0 - s)
-    phi1, phi2, phi3 = robot.sigmoid_phi1, robot.sigmoid_phi2, robot.sigmoid_phi3
-    sigmoid = phi1 * (jax.nn.sigmoid(phi2 * (qd + phi3)) - jax.nn.sigmoid(phi2 * phi3))
-    return robot.viscous * qd + coulomb + sigmoid
+    return _vector(friction_terms(dyn_params(robot), _entries(qd)))
+
+
+def friction_terms(dp: DynParams, qd):
+    """:func:`friction` as ``n`` scalars, one joint at a time."""
+    out = []
+    for i in range(len(dp.mass)):
+        v = qd[i]
+        s = 0.5 * (1.0 + jnp.tanh(v / dp.coulomb_vs[i]))
+        coulomb = dp.coulomb_pos[i] * s + dp.coulomb_neg[i] * (1.0 - s)
+        phi1, phi2, phi3 = dp.phi1[i], dp.phi2[i], dp.phi3[i]
+        sigmoid = phi1 * (jax.nn.sigmoid(phi2 * (v + phi3)) - jax.nn.sigmoid(phi2 * phi3))
+        out.append(dp.viscous[i] * v + coulomb + sigmoid)
+    return out
 
 
 def forward_dynamics(robot: Robot, q, qd, tau):
     """Joint accelerations ``qdd (n,)`` rad/s^2 from ``tau (n,)`` N m, friction included."""
-    M, h = plant_terms(robot, q, qd)
-    return la.solve_spd(M, tau - h - friction(robot, qd))
+    ch, dp, inert = _setup(robot, q)
+    qd = _entries(qd)
+    F = friction_terms(dp, qd)
+    return _vector(forward_dynamics_terms(dp, ch, inert, qd,
+                                          [tau[i] - F[i] for i in range(robot.dof)]))
+
+
+def forward_dynamics_terms(dp: DynParams, ch, inert, qd, tau):
+    """``M^{-1} (tau - C qd - G)`` as ``n`` scalars (friction not included), by an
+    unrolled Cholesky solve."""
+    h = newton_euler(ch, inert, qd, qd, [jnp.zeros_like(x) for x in qd], dp.gravity)
+    M = composite_mass_matrix(dp, ch, inert)
+    return la.cho_solve_list(la.cholesky(M), [tau[i] - h[i] for i in range(len(h))])
 
 
 def coriolis_matrix(robot: Robot, q, qd):
@@ -165,22 +325,21 @@ def coriolis_matrix(robot: Robot, q, qd):
 
 
 def coriolis_times(robot: Robot, q, qd, v):
-    """``C(q, qd) v`` ``(n,)`` for the Christoffel ``C``, without forming it: by
-    polarisation of the gravity-free RNEA (see :func:`reference_torque`)."""
-    f, mass, c, Iw = _setup(robot, q)
-    zero3 = jnp.zeros(3, q.dtype)
-    zero = jnp.zeros_like(qd)
-    h = lambda x: _rnea(f, mass, c, Iw, x, zero, zero3)
-    return 0.5 * (h(qd + v) - h(qd) - h(v))
+    """``C(q, qd) v`` ``(n,)`` for the Christoffel ``C``, without forming it: the
+    bilinear Newton-Euler pass of :func:`newton_euler`, gravity- and acceleration-free."""
+    ch, _, inert = _setup(robot, q)
+    zero = [jnp.zeros_like(qd[0])] * len(qd)
+    return _vector(newton_euler(ch, inert, _entries(qd), _entries(v), zero, None))
 
 
 def plant_terms(robot: Robot, q, qd):
     """``(M(q) (n, n), C(q, qd) qd + G(q) (n,))`` from one set of frames: what a
     forward-dynamics step needs."""
-    f, mass, c, Iw = _setup(robot, q)
-    M = _composite_mass_matrix(robot, f, mass, c, Iw)
-    h = _rnea(f, mass, c, Iw, qd, jnp.zeros_like(qd), robot.gravity.astype(q.dtype))
-    return M, h
+    ch, dp, inert = _setup(robot, q)
+    M = la.materialize(composite_mass_matrix(dp, ch, inert))
+    qd = _entries(qd)
+    h = newton_euler(ch, inert, qd, qd, [jnp.zeros_like(x) for x in qd], dp.gravity)
+    return jnp.stack([jnp.stack(row) for row in M]), _vector(h)
 
 
 def kinetic_energy(robot: Robot, q, qd):
@@ -190,6 +349,6 @@ def kinetic_energy(robot: Robot, q, qd):
 
 def potential_energy(robot: Robot, q):
     """Gravitational potential ``-sum_i m_i g . c_i`` J (zero at the world origin)."""
-    f = frames(robot, q)
-    mass, c, _ = _world_inertials(robot, f)
-    return -jnp.sum(mass * jnp.sum(c * robot.gravity[None, :], axis=-1))
+    _, dp, inert = _setup(robot, q)
+    g = dp.gravity
+    return -sum(m * la.dot3(g, c) for m, c in zip(inert.mass, inert.c, strict=True))

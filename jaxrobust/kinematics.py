@@ -2,7 +2,8 @@
 
 All functions take one sample (``q (n,)`` rad) and return world-frame
 quantities; ``vmap`` at the call site. The chain is unrolled over its static
-length with broadcast arithmetic only (see :mod:`jaxrobust._linalg`).
+length at scalar level (:func:`chain`, see :mod:`jaxrobust._linalg`); :func:`frames`,
+:func:`forward` and :func:`jacobian` are the same chain packed into arrays.
 """
 
 from __future__ import annotations
@@ -32,72 +33,126 @@ class Frames(NamedTuple):
     ee_p: jax.Array
 
 
-def _dh(robot: Robot, i: int, theta):
-    """Rotation and translation of link ``i``'s DH transform."""
-    ct, st = jnp.cos(theta), jnp.sin(theta)
-    ca, sa = jnp.cos(robot.alpha[i]), jnp.sin(robot.alpha[i])
-    a, d = robot.a[i], robot.d[i]
-    z, o = jnp.zeros_like(ct), jnp.ones_like(ct)
-    if robot.convention == "standard":  # Rz(theta) Tz(d) Tx(a) Rx(alpha)
-        R = jnp.stack(
-            [
-                jnp.stack([ct, -st * ca, st * sa]),
-                jnp.stack([st, ct * ca, -ct * sa]),
-                jnp.stack([z, sa * o, ca * o]),
-            ]
-        )
-        p = jnp.stack([a * ct, a * st, d * o])
-    else:  # Rx(alpha) Tx(a) Rz(theta) Tz(d)
-        R = jnp.stack(
-            [
-                jnp.stack([ct, -st, z]),
-                jnp.stack([st * ca, ct * ca, -sa * o]),
-                jnp.stack([st * sa, ct * sa, ca * o]),
-            ]
-        )
-        p = jnp.stack([a * o, -sa * d, ca * d])
-    return R, p
+class Chain(NamedTuple):
+    """:class:`Frames` at scalar level (see :mod:`jaxrobust._linalg`): per link ``i`` the
+    rotation ``R[i]`` as three column 3-tuples, the origin ``p[i]``, joint ``i``'s axis
+    ``axis[i]`` and point ``axis_point[i]`` as 3-tuples; the tool frame ``ee_R, ee_p``."""
+
+    R: list
+    p: list
+    axis: list
+    axis_point: list
+    ee_R: tuple
+    ee_p: tuple
 
 
-def frames(robot: Robot, q) -> Frames:
-    """All link frames, joint axes and the tool frame at ``q (n,)``."""
-    R, p = robot.base_R, robot.base_p
+class KinParams(NamedTuple):
+    """A robot's constant geometry at scalar level, prepared once outside a loop: per
+    joint ``i`` ``cos/sin alpha_i``, ``a_i``, ``d_i`` (m), ``offset_i`` (rad); the base
+    and tool rotations as column 3-tuples, their translations as 3-tuples (m)."""
+
+    ca: list
+    sa: list
+    a: list
+    d: list
+    offset: list
+    base_R: tuple
+    base_p: tuple
+    tool_R: tuple
+    tool_p: tuple
+
+
+def kin_params(robot: Robot) -> KinParams:
+    """:class:`KinParams` of ``robot``."""
+    n = robot.dof
+    ca, sa = jnp.cos(robot.alpha), jnp.sin(robot.alpha)
+    return KinParams([ca[i] for i in range(n)], [sa[i] for i in range(n)],
+                     [robot.a[i] for i in range(n)], [robot.d[i] for i in range(n)],
+                     [robot.offset[i] for i in range(n)], la.columns(robot.base_R),
+                     la.vec3(robot.base_p), la.columns(robot.tool_R), la.vec3(robot.tool_p))
+
+
+def chain(robot: Robot, q, kp: KinParams | None = None) -> Chain:
+    """Every frame of the chain at ``q`` (``(n,)`` rad, or ``n`` scalars), as scalars (the
+    hot-path form of :func:`frames`); ``kp``: the robot's :func:`kin_params`, prepared
+    once by a caller that loops.
+
+    Link ``i``'s DH transform acts on the previous frame's columns ``X, Y, Z``
+    directly. ``standard``, ``Rz(theta) Tz(d) Tx(a) Rx(alpha)``: ``X' = c X + s Y``,
+    ``u = c Y - s X``, ``Y' = ca u + sa Z``, ``Z' = ca Z - sa u``, ``p' = p + d Z + a X'``.
+    ``modified``, ``Rx(alpha) Tx(a) Rz(theta) Tz(d)``: ``Y_a = ca Y + sa Z``,
+    ``Z' = ca Z - sa Y``, ``X' = c X + s Y_a``, ``Y' = c Y_a - s X``, ``p' = p + a X + d Z'``.
+    """
+    kp = kin_params(robot) if kp is None else kp
+    n = robot.dof
+    R, p = kp.base_R, kp.base_p
+    theta = [q[i] + kp.offset[i] for i in range(n)]
+    # One joint at a time, as a batch of samples: a sample's cos/sin then does not
+    # depend on its neighbours in an array (vectorised and scalar libm code differ in
+    # the last bit). Materialised: XLA would re-evaluate them in every term.
+    cos, sin = la.materialize(([jnp.cos(x) for x in theta], [jnp.sin(x) for x in theta]))
     Rs, ps, axes, points = [], [], [], []
-    theta = q + robot.offset
-    for i in range(robot.dof):
+    for i in range(n):
+        c, s = cos[i], sin[i]
+        ca, sa, a, d = kp.ca[i], kp.sa[i], kp.a[i], kp.d[i]
+        X, Y, Z = R
         if robot.convention == "standard":
-            axes.append(R[:, 2])
+            axes.append(Z)
             points.append(p)
-        Ri, pi = _dh(robot, i, theta[i])
-        # Each frame feeds the next one and many terms downstream: computed once
-        # (XLA:CPU would otherwise re-derive the chain inside every consumer).
-        p, R = la.materialize((p + la.mv(R, pi), la.mm(R, Ri)))
+            Xn = la.add3(la.scale3(c, X), la.scale3(s, Y))
+            u = la.sub3(la.scale3(c, Y), la.scale3(s, X))
+            Yn = la.add3(la.scale3(ca, u), la.scale3(sa, Z))
+            Zn = la.sub3(la.scale3(ca, Z), la.scale3(sa, u))
+            p = la.add3(p, la.add3(la.scale3(d, Z), la.scale3(a, Xn)))
+        else:
+            Ya = la.add3(la.scale3(ca, Y), la.scale3(sa, Z))
+            Zn = la.sub3(la.scale3(ca, Z), la.scale3(sa, Y))
+            Xn = la.add3(la.scale3(c, X), la.scale3(s, Ya))
+            Yn = la.sub3(la.scale3(c, Ya), la.scale3(s, X))
+            p = la.add3(p, la.add3(la.scale3(a, X), la.scale3(d, Zn)))
+        # Each frame feeds the next one and many terms downstream: computed once.
+        R, p = la.materialize(((Xn, Yn, Zn), p))
         if robot.convention == "modified":
-            axes.append(R[:, 2])
+            axes.append(R[2])
             points.append(p)
         Rs.append(R)
         ps.append(p)
-    ee_p = p + la.mv(R, robot.tool_p)
-    ee_R = la.mm(R, robot.tool_R)
-    return Frames(jnp.stack(Rs), jnp.stack(ps), jnp.stack(axes), jnp.stack(points), ee_R, ee_p)
+    ee_p = la.add3(p, la.rotate3(R, kp.tool_p))
+    ee_R = tuple(la.rotate3(R, col) for col in kp.tool_R)
+    return Chain(Rs, ps, axes, points, *la.materialize((ee_R, ee_p)))
+
+
+def jacobian_columns(c: Chain, point):
+    """Columns ``[v; omega]`` (6-tuples) of the geometric Jacobian of ``point`` (a
+    3-tuple, world frame) fixed to the last link: ``(z_i x (point - s_i), z_i)``."""
+    return [la.cross3(z, la.sub3(point, s)) + z for z, s in zip(c.axis, c.axis_point, strict=True)]
+
+
+def frames(robot: Robot, q) -> Frames:
+    """All link frames, joint axes and the tool frame at ``q (n,)``: :func:`chain` as arrays."""
+    ch = chain(robot, q)
+    mat = la.from_columns
+    return Frames(jnp.stack([mat(R) for R in ch.R]), jnp.stack([la.array3(p) for p in ch.p]),
+                  jnp.stack([la.array3(z) for z in ch.axis]),
+                  jnp.stack([la.array3(s) for s in ch.axis_point]), mat(ch.ee_R),
+                  la.array3(ch.ee_p))
 
 
 def forward(robot: Robot, q):
     """End-effector pose ``(p (3,) m, R (3, 3))`` in the world frame at ``q (n,)`` rad."""
-    f = frames(robot, q)
-    return f.ee_p, f.ee_R
-
-
-def _geometric_jacobian(f: Frames, point):
-    """``(6, n)`` Jacobian ``[v; omega]`` of a point fixed to the last link."""
-    Jv = la.cross(f.axis, point[None, :] - f.axis_point)  # (n, 3)
-    return jnp.concatenate([Jv.T, f.axis.T], axis=0)
+    ch = chain(robot, q)
+    return la.array3(ch.ee_p), la.from_columns(ch.ee_R)
 
 
 def jacobian(robot: Robot, q):
     """Geometric Jacobian ``(6, n)`` of the tool frame, world frame, rows ``[v; omega]``."""
-    f = frames(robot, q)
-    return _geometric_jacobian(f, f.ee_p)
+    ch = chain(robot, q)
+    return jacobian_matrix(jacobian_columns(ch, ch.ee_p))
+
+
+def jacobian_matrix(cols):
+    """Columns from :func:`jacobian_columns` -> ``(6, n)`` array."""
+    return jnp.stack([jnp.stack(c) for c in cols], axis=-1)
 
 
 def jacobian_dot_qd(robot: Robot, q, qd):

@@ -39,13 +39,16 @@ def normalize(phi):
 
 def to_matrix(phi):
     """Rotation matrix ``(3, 3)`` of the unit quaternion ``phi = [w, x, y, z]`` (active)."""
-    eta, eps = phi[0], phi[1:]
-    eye = jnp.eye(3, dtype=phi.dtype)
-    return (
-        (eta * eta - la.dot(eps, eps)) * eye
-        + 2.0 * eps[:, None] * eps[None, :]
-        + 2.0 * eta * la.skew(eps)
-    )
+    return jnp.stack([jnp.stack(row) for row in to_matrix_entries(phi)])
+
+
+def to_matrix_entries(phi):
+    """:func:`to_matrix` as a nested list ``R[i][j]`` of scalars."""
+    w, x, y, z = phi[0], phi[1], phi[2], phi[3]
+    d = w * w - (x * x + y * y + z * z)
+    return [[d + 2.0 * x * x, 2.0 * x * y - 2.0 * w * z, 2.0 * x * z + 2.0 * w * y],
+            [2.0 * y * x + 2.0 * w * z, d + 2.0 * y * y, 2.0 * y * z - 2.0 * w * x],
+            [2.0 * z * x - 2.0 * w * y, 2.0 * z * y + 2.0 * w * x, d + 2.0 * z * z]]
 
 
 def to_matrix_paper(phi):
@@ -63,23 +66,36 @@ def from_matrix(R, reference=None):
     ``w >= 0``), which keeps a trajectory's quaternion continuous when the
     previous value is passed as the reference.
     """
-    tr = R[0, 0] + R[1, 1] + R[2, 2]
+    ref = None if reference is None else [reference[i] for i in range(4)]
+    return jnp.stack(from_matrix_entries([[R[i, j] for j in range(3)] for i in range(3)], ref))
+
+
+def from_matrix_entries(R, reference=None):
+    """:func:`from_matrix` of a nested list ``R[i][j]`` of scalars; ``reference`` a
+    sequence of 4 scalars (or None); returns 4 scalars."""
+    tr = R[0][0] + R[1][1] + R[2][2]
     # Four candidates, each scaled by 4*(its dominant component).
-    c0 = jnp.stack([1.0 + tr, R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    c1 = jnp.stack([R[2, 1] - R[1, 2], 1.0 + R[0, 0] - R[1, 1] - R[2, 2],
-                    R[0, 1] + R[1, 0], R[0, 2] + R[2, 0]])
-    c2 = jnp.stack([R[0, 2] - R[2, 0], R[0, 1] + R[1, 0],
-                    1.0 - R[0, 0] + R[1, 1] - R[2, 2], R[1, 2] + R[2, 1]])
-    c3 = jnp.stack([R[1, 0] - R[0, 1], R[0, 2] + R[2, 0], R[1, 2] + R[2, 1],
-                    1.0 - R[0, 0] - R[1, 1] + R[2, 2]])
-    dom = jnp.stack([1.0 + tr, 1.0 + R[0, 0] - R[1, 1] - R[2, 2],
-                     1.0 - R[0, 0] + R[1, 1] - R[2, 2], 1.0 - R[0, 0] - R[1, 1] + R[2, 2]])
-    k = jnp.argmax(dom)
-    c = jnp.select([k == 0, k == 1, k == 2], [c0, c1, c2], c3)
-    q = c / (2.0 * jnp.sqrt(jnp.maximum(dom[k], 1e-300)))
-    if reference is None:
-        reference = jnp.array([1.0, 0.0, 0.0, 0.0], R.dtype)
-    return jnp.where(la.dot(q, reference) < 0, -q, q)
+    cands = [
+        (1.0 + tr, R[2][1] - R[1][2], R[0][2] - R[2][0], R[1][0] - R[0][1]),
+        (R[2][1] - R[1][2], 1.0 + R[0][0] - R[1][1] - R[2][2], R[0][1] + R[1][0],
+         R[0][2] + R[2][0]),
+        (R[0][2] - R[2][0], R[0][1] + R[1][0], 1.0 - R[0][0] + R[1][1] - R[2][2],
+         R[1][2] + R[2][1]),
+        (R[1][0] - R[0][1], R[0][2] + R[2][0], R[1][2] + R[2][1],
+         1.0 - R[0][0] - R[1][1] + R[2][2]),
+    ]
+    dom = [cands[k][k] for k in range(4)]
+    # The first largest dominant component (argmax's choice), as selects.
+    best, c = dom[0], cands[0]
+    for k in range(1, 4):
+        take = dom[k] > best
+        best = jnp.where(take, dom[k], best)
+        c = tuple(jnp.where(take, a, b) for a, b in zip(cands[k], c, strict=True))
+    scale = 2.0 * jnp.sqrt(jnp.maximum(best, 1e-300))
+    q = tuple(x / scale for x in c)
+    s = q[0] if reference is None else la.dotn(q, reference)
+    flip = s < 0
+    return tuple(jnp.where(flip, -x, x) for x in q)
 
 
 def B(phi):
@@ -90,7 +106,14 @@ def B(phi):
 
 def derivative(phi, omega):
     """``d phi / dt = B(phi) omega / 2`` (paper (10), (15)); ``omega (3,)`` rad/s, world frame."""
-    return 0.5 * la.mv(B(phi), omega)
+    return jnp.stack(derivative_entries([phi[i] for i in range(4)], la.vec3(omega)))
+
+
+def derivative_entries(phi, omega):
+    """:func:`derivative` of 4 + 3 scalars -> 4 scalars: ``[-eps . w, eta w - eps x w] / 2``."""
+    eta, eps = phi[0], tuple(phi[1:])
+    v = la.sub3(la.scale3(eta, omega), la.cross3(eps, omega))
+    return (-0.5 * la.dot3(eps, omega), 0.5 * v[0], 0.5 * v[1], 0.5 * v[2])
 
 
 def error(R, R_d, reference=None):

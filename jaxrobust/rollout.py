@@ -35,7 +35,7 @@ import numpy as np
 
 from jaxrobust import _linalg as la
 from jaxrobust import controller as ctl
-from jaxrobust import dynamics, kinematics, subtasks
+from jaxrobust import dynamics, kinematics
 from jaxrobust import quaternion as quat
 from jaxrobust.robots.model import Robot
 
@@ -243,10 +243,6 @@ class Result(NamedTuple):
     traces: dict  # name -> (n_trace, ...) arrays; empty for traces="none"
 
 
-def _finite(tree):
-    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(tree)]))
-
-
 def _batch_anchor(dtype, *trees):
     """A scalar ``0`` of ``dtype`` that depends on every numeric input leaf.
 
@@ -266,101 +262,215 @@ def _batch_anchor(dtype, *trees):
     return jnp.where(s == s, jnp.zeros((), dtype), jnp.zeros((), dtype))
 
 
-def _zero_control(n: int, m: int, dtype, anchor) -> ctl.Control:
-    """A :class:`~jaxrobust.controller.Control` of zeros (the RK4 loop's initial carry)."""
-    z = lambda *shape: jnp.zeros(shape, dtype) + anchor
-    return ctl.Control(tau=z(n), e_p=z(3), e_phi=z(4), r_q=z(n), e_N=z(n), z=z(n + m),
-                       rho_q=z(), W_hat=z(n), qd_r=z(n), qdd_r=z(n), J=z(m, n))
+_KINEMATIC_FIELDS = ("a", "alpha", "d", "offset", "base_p", "base_R", "tool_p", "tool_R")
+
+
+def _same_kinematics(plant: Robot, model: Robot) -> bool:
+    """Whether ``plant`` carries the very arrays of ``model``'s geometry (a Monte Carlo
+    plant is the model with its inertials perturbed): then the two share one set of
+    frames per stage. Decided at trace time, on object identity; equal values held in
+    other arrays are merely not shared."""
+    return plant.convention == model.convention and all(
+        getattr(plant, f) is getattr(model, f) for f in _KINEMATIC_FIELDS)
+
+
+def _entries(x):
+    return [x[i] for i in range(len(x))]
+
+
+def _max_abs(xs):
+    out = jnp.abs(xs[0])
+    for x in xs[1:]:
+        out = jnp.maximum(out, jnp.abs(x))
+    return out
+
+
+def _all_finite(xs):
+    ok = jnp.isfinite(xs[0])
+    for x in xs[1:]:
+        ok = ok & jnp.isfinite(x)
+    return ok
+
+
+class _Stage1(NamedTuple):
+    """What the metrics read of the law at the start of a step (RK4 stage 1)."""
+
+    tau: list
+    e_p: tuple
+    e_phi: tuple
+    r_q: list
+    z_n: jax.Array  # ||z_q||
+    e_N_n: jax.Array  # ||e_N||
+    ratio: jax.Array  # ||W theta~ + xi_rq|| / rho_q of (29) (0 unless measured)
+
+
+class State(NamedTuple):
+    """The closed loop's carry: plant joints, desired orientation, the sign reference of
+    the error quaternion, metric accumulators, status, and the stage-1 law of the step
+    at each trace point (``row``)."""
+
+    q: list
+    qd: list
+    phi_d: list
+    e_ref: list
+    acc: dict
+    status: jax.Array
+    t_fail: jax.Array
+    first: tuple
+    row: dict
 
 
 def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Disturbance,
             init: Initial, cfg: RolloutConfig, ctrl: ctl.ControllerConfig, *,
             key=None, noise: Noise | None = None, obstacles=None) -> Result:
-    """One closed-loop rollout; ``plant`` is the true robot, ``model`` the nominal one."""
+    """One closed-loop rollout; ``plant`` is the true robot, ``model`` the nominal one.
+
+    Everything inside the loop is scalar code (:mod:`jaxrobust._linalg`): the state is
+    lists of scalars, and the robots' constant parameters are prepared once, before
+    the loop, so that under ``vmap`` every quantity is one contiguous batch vector.
+    """
     dtype = init.q.dtype
     dt = jnp.asarray(cfg.dt, dtype)
-    n = plant.dof
+    n, m = plant.dof, ctrl.m
     if key is None:
         key = jax.random.PRNGKey(0)
     anchor = _batch_anchor(dtype, plant, model, gains, traj, disturbance, init, key, noise,
                            obstacles)
+    mprep = ctl.prepare(model)
+    pkin, pdyn = kinematics.kin_params(plant), dynamics.dyn_params(plant)
+    shared = noise is None and _same_kinematics(plant, model)
+    amp, freq, phase = (jnp.asarray(a) for a in (disturbance.amplitude, disturbance.freq,
+                                                  disturbance.phase))
+    K = amp.shape[1]
+    dist = [([amp[j, k] for k in range(K)], [freq[j, k] for k in range(K)],
+             [phase[j, k] for k in range(K)], disturbance.bias[j]) for j in range(n)]
+    tau_max, q_min, q_max = (_entries(x) for x in (plant.tau_max, plant.q_min, plant.q_max))
 
-    def law(t, q, qd, phi_d, e_ref, meas):
+    def xi_at(t):  # the disturbance xi_d(t), n scalars
+        out = []
+        for a_j, f_j, p_j, b_j in dist:
+            s = b_j
+            for a, f, p in zip(a_j, f_j, p_j, strict=True):
+                s = s + a * jnp.sin(f * t + p)
+            out.append(s)
+        return out
+
+    def law_at(t, q, qd, phi_d, e_ref, meas):
         if meas is not None:
-            q, qd = q + meas[0], qd + meas[1]
-        return ctl.control(model, gains, ctrl, traj, t, q, qd, phi_d, e_ref, obstacles)
+            q = [a + b for a, b in zip(q, meas[0], strict=True)]
+            qd = [a + b for a, b in zip(qd, meas[1], strict=True)]
+        return ctl.law(model, mprep, gains, ctrl, traj, t, q, qd, phi_d, e_ref, obstacles)
 
-    def applied(tau):
-        return jnp.clip(tau, -plant.tau_max, plant.tau_max) if cfg.saturate else tau
+    def plant_at(t, q, qd, tau, c):
+        """``qdd`` of the true plant under ``tau`` (n scalars) and the disturbance, with
+        what the (29) check reuses: its frames, inertials, friction and ``xi_d(t)``."""
+        ch = c.chain if (shared and c is not None) else kinematics.chain(plant, q, pkin)
+        inert = dynamics.inertials(pdyn, ch)
+        F = dynamics.friction_terms(pdyn, qd)
+        xi = xi_at(t)
+        if cfg.saturate:
+            tau = [jnp.clip(x, -u, u) for x, u in zip(tau, tau_max, strict=True)]
+        rhs = [a - b - c_ for a, b, c_ in zip(tau, xi, F, strict=True)]
+        qdd = dynamics.forward_dynamics_terms(pdyn, ch, inert, qd, rhs)
+        return qdd, (ch, inert, F, xi)
 
-    def vector_field(t, x, tau):
-        q, qd, phi_d = x
-        qdd = dynamics.forward_dynamics(plant, q, qd, applied(tau) - disturbance(t))
-        return (qd, qdd, quat.derivative(phi_d, traj.angular_velocity(t)))
+    def stage1(c: ctl.Law, qd, plant_parts, meas_qd) -> _Stage1:
+        ch, inert, F, xi = plant_parts
+        z = c.r_q + ctl.task_error_terms(ctrl, c.e_p, c.e_phi)
+        e_N = ctl.subtask_error(c, meas_qd)
+        if cfg.check_assumption:
+            # (29) on the true plant at the true state: W theta of the plant, with the
+            # law's qd_r, qdd_r, plus its friction and the disturbance, against W_hat.
+            W = dynamics.reference_torque_terms(pdyn, ch, inert, qd, c.qd_r, c.qdd_r)
+            diff = [w + f + x - wh for w, f, x, wh in zip(W, F, xi, c.W_hat, strict=True)]
+            ratio = la.safe_norm_seq(diff) / c.rho_q
+        else:
+            ratio = jnp.zeros_like(c.rho_q)
+        return _Stage1(list(c.tau), tuple(c.e_p), tuple(c.e_phi), list(c.r_q),
+                       la.safe_norm_seq(z), la.safe_norm_seq(e_N), ratio)
 
-    def rk4(t, x, control_at, keep_first=True):
-        """One classical RK4 step from ``x`` at ``t``; also returns the control at stage 1.
+    nodes = jnp.asarray(RK4_NODES, dtype)
+    weights = jnp.asarray(RK4_WEIGHTS, dtype)
 
-        The four stages run as a loop over the tableau, so the program holds one copy
-        of the law and the dynamics instead of four (XLA compile time scales with it);
-        ``k_sum = k1 + 2 k2 + 2 k3 + k4``, summed in that order. ``control_at(t, x)``
-        returns a :class:`~jaxrobust.controller.Control` (``keep_first``: its stage-1 value
-        is returned too) or, with ``keep_first=False``, just a torque.
-        """
-        nodes = jnp.asarray(RK4_NODES, dtype)
-        weights = jnp.asarray(RK4_WEIGHTS, dtype)
+    def rk4(t, x, e_ref, meas, s1_init):
+        """One classical RK4 step from ``x = (q, qd, phi_d)`` at ``t``; also returns the
+        law's stage-1 summary. The four stages run as a loop over the tableau, so the
+        program holds one copy of the law and the plant (XLA compile time scales with
+        it); ``k_sum = k1 + 2 k2 + 2 k3 + k4``, summed in that order."""
         axpy = lambda h, k_, y: jax.tree_util.tree_map(lambda a, b: a + h * b, y, k_)
+        meas_qd = None if meas is None else meas[1]
 
         def stage(i, carry):
-            x_i, k_sum, c_first = carry
+            x_i, k_sum, tau_held, s1 = carry
+            q_i, qd_i, phi_i = x_i
             t_i = t + nodes[i] * dt
-            c = control_at(t_i, x_i)
-            k_i = vector_field(t_i, x_i, c.tau if keep_first else c)
+            if cfg.control == "zoh":
+                def first_stage(_):
+                    c = law_at(t_i, q_i, qd_i, phi_i, e_ref, meas)
+                    qdd, parts = plant_at(t_i, q_i, qd_i, c.tau, c)
+                    mqd = qd_i if meas_qd is None else [a + b for a, b in
+                                                        zip(qd_i, meas_qd, strict=True)]
+                    return list(c.tau), qdd, stage1(c, qd_i, parts, mqd)
+
+                def later_stage(_):
+                    qdd, _ = plant_at(t_i, q_i, qd_i, tau_held, None)
+                    return tau_held, qdd, s1
+
+                tau_held, qdd, s1 = jax.lax.cond(i == 0, first_stage, later_stage, None)
+            else:
+                c = law_at(t_i, q_i, qd_i, phi_i, e_ref, meas)
+                qdd, parts = plant_at(t_i, q_i, qd_i, c.tau, c)
+                mqd = qd_i if meas_qd is None else [a + b for a, b in
+                                                    zip(qd_i, meas_qd, strict=True)]
+                s1 = jax.lax.cond(i == 0, lambda _: stage1(c, qd_i, parts, mqd),
+                                  lambda _: s1, None)
+            dphi = list(quat.derivative_entries(phi_i, traj.angular_velocity(t_i)))
+            k_i = (list(qd_i), list(qdd), dphi)
             k_sum = axpy(weights[i], k_i, k_sum)
             x_next = axpy(nodes[jnp.minimum(i + 1, 3)] * dt, k_i, x)
-            c_first = jax.tree_util.tree_map(lambda a, b: jnp.where(i == 0, a, b), c, c_first)
-            return x_next, k_sum, c_first
+            return x_next, k_sum, tau_held, s1
 
         zeros = lambda tree: jax.tree_util.tree_map(lambda a: jnp.zeros_like(a) + anchor, tree)
-        c0 = _zero_control(n, ctrl.m, dtype, anchor) if keep_first else zeros(x[0])
-        _, k_sum, c_first = jax.lax.fori_loop(0, 4, stage, (x, zeros(x), c0))
-        x_new = jax.tree_util.tree_map(lambda a, b: a + dt / 6.0 * b, x, k_sum)
-        return (x_new[0], x_new[1], quat.normalize(x_new[2])), c_first
+        _, k_sum, _, s1 = jax.lax.fori_loop(0, 4, stage, (x, zeros(x), zeros(x[0]), s1_init))
+        q, qd, phi = jax.tree_util.tree_map(lambda a, b: a + dt / 6.0 * b, x, k_sum)
+        phi_n = la.safe_norm_seq(phi)
+        return (q, qd, [p / phi_n for p in phi]), s1
 
-    def step(state, k):
-        x, e_ref, acc, status, t_fail, first = state
+    zero = anchor
+    s1_zero = _Stage1([zero] * n, (zero,) * 3, (zero,) * 4, [zero] * n, zero, zero, zero)
+
+    def step(state: State, k):
+        j_in = k % cfg.trace_every  # position inside the trace interval
         t = k.astype(dtype) * dt
         if noise is not None:
             kq, kqd = jax.random.split(jax.random.fold_in(key, k))
-            meas = (noise.q * jax.random.normal(kq, (n,), dtype),
-                    noise.qd * jax.random.normal(kqd, (n,), dtype))
+            mq = noise.q * jax.random.normal(kq, (n,), dtype)
+            mqd = noise.qd * jax.random.normal(kqd, (n,), dtype)
+            meas = (_entries(mq), _entries(mqd))
         else:
             meas = None
-        if cfg.control == "zoh":
-            c1 = law(t, *x, e_ref, meas)
-            x_new, _ = rk4(t, x, lambda t_, x_: c1.tau, keep_first=False)
-        else:
-            x_new, c1 = rk4(t, x, lambda t_, x_: law(t_, *x_, e_ref, meas))
+        x = (state.q, state.qd, state.phi_d)
+        x_new, c1 = rk4(t, x, state.e_ref, meas, s1_zero)
 
         # Metrics of the state at t (stage 1 of this step).
-        q, qd, _ = x
+        q, qd = state.q, state.qd
         after = t >= cfg.settle_time
-        e_p_n = la.safe_norm(c1.e_p)
-        e_eps_n = la.safe_norm(c1.e_phi[1:]) if ctrl.m == 6 else jnp.zeros_like(e_p_n)
-        one_m_eta = 1.0 - c1.e_phi[0] if ctrl.m == 6 else jnp.zeros_like(e_p_n)
-        z_n = la.safe_norm(c1.z)
-        e_N_n = la.safe_norm(c1.e_N)
-        tau_abs = jnp.max(jnp.abs(c1.tau))
-        excess = jnp.max(jnp.maximum(jnp.abs(c1.tau) - plant.tau_max, 0.0))
-        margin = subtasks.joint_limit_margin(plant, q)
-        if cfg.check_assumption:
-            true_w = (dynamics.reference_torque(plant, q, qd, c1.qd_r, c1.qdd_r)
-                      + dynamics.friction(plant, qd) + disturbance(t))
-            ratio = la.safe_norm(true_w - c1.W_hat) / c1.rho_q
+        e_p_n = la.safe_norm_seq(c1.e_p)
+        if m == 6:
+            e_eps_n = la.safe_norm_seq(c1.e_phi[1:])
+            one_m_eta = 1.0 - c1.e_phi[0]
         else:
-            ratio = jnp.zeros_like(z_n)
+            e_eps_n = one_m_eta = jnp.zeros_like(e_p_n)
+        z_n, e_N_n, ratio = c1.z_n, c1.e_N_n, c1.ratio
+        tau_abs = _max_abs(c1.tau)
+        excess = jnp.maximum(jnp.abs(c1.tau[0]) - tau_max[0], 0.0)
+        margin = jnp.minimum(q[0] - q_min[0], q_max[0] - q[0])
+        for j in range(1, n):
+            excess = jnp.maximum(excess, jnp.maximum(jnp.abs(c1.tau[j]) - tau_max[j], 0.0))
+            margin = jnp.minimum(margin, jnp.minimum(q[j] - q_min[j], q_max[j] - q[j]))
+        acc = state.acc
         w_after = after.astype(dtype)
-        acc = dict(
+        new_acc = dict(
             n_after=acc["n_after"] + w_after,
             e_p_sq=acc["e_p_sq"] + w_after * e_p_n**2,
             e_p_max=jnp.maximum(acc["e_p_max"], jnp.where(after, e_p_n, 0.0)),
@@ -374,7 +484,7 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
             tau_excess=jnp.maximum(acc["tau_excess"], excess),
             cost_p=acc["cost_p"] + dt * e_p_n**2,
             cost_o=acc["cost_o"] + dt * e_eps_n**2,
-            cost_tau=acc["cost_tau"] + dt * la.dot(c1.tau, c1.tau),
+            cost_tau=acc["cost_tau"] + dt * la.dotn(c1.tau, c1.tau),
             margin=jnp.minimum(acc["margin"], margin),
             e_eta_min=jnp.minimum(acc["e_eta_min"], c1.e_phi[0]),
             a_held=acc["a_held"] + (ratio <= 1.0).astype(dtype),
@@ -383,83 +493,110 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
         )
 
         # Status: judge the new state; freeze on a stop_on event.
-        bad = jnp.int32(0)
-        bad = bad | jnp.where(_finite(x_new), 0, NONFINITE).astype(jnp.int32)
         q_new = x_new[0]
-        out = jnp.any((q_new < plant.q_min) | (q_new > plant.q_max))
-        bad = bad | jnp.where(out, JOINT_LIMIT, 0).astype(jnp.int32)
+        bad = jnp.where(_all_finite(q_new + x_new[1] + x_new[2]), 0, NONFINITE)
+        out = (q_new[0] < q_min[0]) | (q_new[0] > q_max[0])
+        for j in range(1, n):
+            out = out | (q_new[j] < q_min[j]) | (q_new[j] > q_max[j])
+        bad = bad | jnp.where(out, JOINT_LIMIT, 0)
         info = jnp.where(excess > 0, TORQUE_LIMIT, 0) | jnp.where(c1.e_phi[0] < 0, UNWINDING, 0)
+        status = state.status
         running = (status & cfg.stop_mask) == 0
-        new_status = jnp.where(running, status | bad | info.astype(jnp.int32), status)
+        new_status = jnp.where(running, status | (bad | info).astype(jnp.int32), status)
         stopped_now = running & ((new_status & cfg.stop_mask) != 0)
-        t_fail = jnp.where(stopped_now, t + dt, t_fail)
+        t_fail = jnp.where(stopped_now, t + dt, state.t_fail)
         keep = (new_status & cfg.stop_mask) == 0
-        x_out = jax.tree_util.tree_map(lambda a, b: jnp.where(keep, a, b), x_new, x)
-        e_ref_out = jnp.where(keep & running, c1.e_phi, e_ref)
+        sel = lambda a, b: jax.tree_util.tree_map(lambda u, v: jnp.where(keep, u, v), a, b)
+        x_out = sel(x_new, x)
+        e_ref_out = [jnp.where(keep & running, a, b) for a, b in zip(c1.e_phi, state.e_ref,
+                                                                     strict=True)]
         # A metric update that is not finite is dropped (an overflowing torque at the step
         # that ends NONFINITE, or an integral that overflows on the way there), so the
         # metrics stay finite and the status says why. The last good state still counts.
-        acc = jax.tree_util.tree_map(lambda a, b: jnp.where(running & jnp.isfinite(a), a, b),
-                                     acc, state[2])
-        # cost_*: the running integrals of the metrics' tracking_cost, tracking_cost_o and
-        # torque_cost over [0, t + dt] (the tuner's gradient-vs-horizon diagnostic).
-        row = dict(t=t, e_p=e_p_n, e_eps=e_eps_n, one_minus_eta=one_m_eta, z=z_n,
-                   r_q=la.safe_norm(c1.r_q), e_N=e_N_n, tau_max=tau_abs, ratio29=ratio,
-                   cost_p=acc["cost_p"], cost_o=acc["cost_o"], cost_tau=acc["cost_tau"])
-        if cfg.traces == "full":
-            row.update(q=q, qd=qd, tau=c1.tau, e_p_vec=c1.e_p, e_phi_vec=c1.e_phi,
-                       V=ctl.lyapunov(model, ctrl, q, c1.r_q, c1.e_p, c1.e_phi))
+        new_acc = jax.tree_util.tree_map(
+            lambda a, b: jnp.where(running & jnp.isfinite(a), a, b), new_acc, acc)
+        row = state.row
+        if cfg.traces != "none":
+            # cost_*: the running integrals of the metrics' tracking_cost, tracking_cost_o
+            # and torque_cost over [0, t + dt] (the tuner's gradient-vs-horizon diagnostic).
+            new_row = dict(t=t, e_p=e_p_n, e_eps=e_eps_n, one_minus_eta=one_m_eta, z=z_n,
+                           r_q=la.safe_norm_seq(c1.r_q), e_N=e_N_n, tau_max=tau_abs,
+                           ratio29=ratio, cost_p=new_acc["cost_p"], cost_o=new_acc["cost_o"],
+                           cost_tau=new_acc["cost_tau"])
+            if cfg.traces == "full":
+                new_row.update(q=jnp.stack(q), qd=jnp.stack(qd), tau=jnp.stack(c1.tau),
+                               e_p_vec=jnp.stack(c1.e_p), e_phi_vec=jnp.stack(c1.e_phi),
+                               V=ctl.lyapunov(model, ctrl, jnp.stack(q), jnp.stack(c1.r_q),
+                                              jnp.stack(c1.e_p), jnp.stack(c1.e_phi)))
+            row = jax.tree_util.tree_map(lambda a, b: jnp.where(j_in == 0, a, b), new_row, row)
+        first = state.first
         if noise is None:  # the control at t = 0 (z0, V0, phi0), from the first step
             first = jax.tree_util.tree_map(lambda a, b: jnp.where(k == 0, a, b),
-                                           (c1.z, c1.r_q, c1.e_p, c1.e_phi), first)
-        return (x_out, e_ref_out, acc, new_status, t_fail, first), row
+                                           (c1.z_n, c1.r_q, c1.e_p, c1.e_phi), first)
+        return State(*x_out, e_ref_out, new_acc, new_status, t_fail, first, row), None
 
-    def outer(state, j):
+    def health(q):
+        """``(sigma_min(J), sqrt(det(J J^T)))`` of the plant's task Jacobian at ``q``."""
+        ch = kinematics.chain(plant, q, pkin)
+        cols = [c[:m] for c in kinematics.jacobian_columns(ch, ch.ee_p)]
+        A = la.gram_lower(cols)
+        L = la.cholesky(A)
+        manip = jnp.exp(sum(jnp.log(L[i][i]) for i in range(m)))
+        eig = la.eigvalsh_sym(la.full_from_lower(A))
+        lam = eig[0]
+        for e in eig[1:]:
+            lam = jnp.minimum(lam, e)
+        return jnp.sqrt(jnp.maximum(lam, 0.0)), manip
+
+    def outer(state: State, j):
         ks = j * cfg.trace_every + jnp.arange(cfg.trace_every)
-        state, rows = jax.lax.scan(jax.checkpoint(step) if cfg.checkpoint else step, state, ks)
-        row = jax.tree_util.tree_map(lambda r: r[0], rows)  # the value at the trace time
+        state, _ = jax.lax.scan(jax.checkpoint(step) if cfg.checkpoint else step, state, ks)
+        row = state.row
         # Kinematic health at trace points only (an eigen-decomposition per step is costly).
-        q = state[0][0]
-        J = kinematics.jacobian(plant, q)[: ctrl.m]
-        sig = jnp.sqrt(jnp.maximum(jnp.min(la.eigvalsh_jacobi(la.mmT(J, J))), 0.0))
-        manip = kinematics.manipulability(J)
-        status = state[3]
-        running = (status & cfg.stop_mask) == 0
+        sig, manip = health(state.q)
+        running = (state.status & cfg.stop_mask) == 0
         sing = jnp.where(running & (sig < cfg.sigma_min), SINGULAR, 0).astype(jnp.int32)
-        new_status = status | sing
+        new_status = state.status | sing
         t_fail = jnp.where(running & ((new_status & cfg.stop_mask) != 0),
-                           (j + 1) * cfg.trace_every * dt, state[4])
-        state = (state[0], state[1], state[2], new_status, t_fail, state[5])
-        return state, (row, sig, manip)
+                           (j + 1) * cfg.trace_every * dt, state.t_fail)
+        return state._replace(status=new_status, t_fail=t_fail), (row, sig, manip)
 
-    q0, qd0 = init.q + anchor, init.qd + anchor
-    x0 = (q0, qd0, traj.phi_d0.astype(dtype) + anchor)
-    e_ref0 = init.e_ref + anchor
-    if noise is None:
-        # Without measurement noise the law at t = 0 is the first step's stage 1: take it
-        # from there rather than compile another copy of the law.
-        z = lambda *shape: jnp.zeros(shape, dtype) + anchor
-        first0 = (z(n + ctrl.m), z(n), z(3), z(4))
-    else:
-        first0 = ()
-    zero = anchor
+    q0 = [x + anchor for x in _entries(init.q)]
+    qd0 = [x + anchor for x in _entries(init.qd)]
+    phi0 = [x + anchor for x in _entries(traj.phi_d0.astype(dtype))]
+    e_ref0 = [x + anchor for x in _entries(init.e_ref)]
+    first0 = (zero, [zero] * n, (zero,) * 3, (zero,) * 4) if noise is None else ()
     acc0 = dict(n_after=zero, e_p_sq=zero, e_p_max=zero, e_eps_sq=zero, e_eps_max=zero,
                 ome_max=zero, e_N_sq=zero, e_N_max=zero, z_sup=zero, tau_peak=zero,
                 tau_excess=zero, cost_p=zero, cost_o=zero, cost_tau=zero,
                 margin=jnp.asarray(jnp.inf, dtype) + anchor,
                 e_eta_min=jnp.asarray(jnp.inf, dtype) + anchor,
                 a_held=zero, a_ratio=zero, last=(zero, zero, zero))
-    state0 = (x0, e_ref0, acc0, anchor.astype(jnp.int32), jnp.asarray(jnp.inf, dtype) + anchor,
-              first0)
+    row0 = {}
+    if cfg.traces != "none":
+        row0 = dict(t=zero, e_p=zero, e_eps=zero, one_minus_eta=zero, z=zero, r_q=zero,
+                    e_N=zero, tau_max=zero, ratio29=zero, cost_p=zero, cost_o=zero,
+                    cost_tau=zero)
+        if cfg.traces == "full":
+            row0.update(q=jnp.zeros(n, dtype) + anchor, qd=jnp.zeros(n, dtype) + anchor,
+                        tau=jnp.zeros(n, dtype) + anchor, e_p_vec=jnp.zeros(3, dtype) + anchor,
+                        e_phi_vec=jnp.zeros(4, dtype) + anchor, V=zero)
+    state0 = State(q0, qd0, phi0, e_ref0, acc0, anchor.astype(jnp.int32),
+                   jnp.asarray(jnp.inf, dtype) + anchor, first0, row0)
     state, (rows, sig, manip) = jax.lax.scan(outer, state0, jnp.arange(cfg.n_trace))
-    _, _, acc, status, t_fail, first = state
+    acc = state.acc
     if noise is None:
-        z_c0, r_q_c0, e_p_c0, e_phi_c0 = first
+        z0_n, r_q_c0, e_p_c0, e_phi_c0 = state.first
     else:
-        c0 = law(jnp.zeros((), dtype), *x0, e_ref0, None)
-        z_c0, r_q_c0, e_p_c0, e_phi_c0 = c0.z, c0.r_q, c0.e_p, c0.e_phi
+        c0 = law_at(jnp.zeros((), dtype), q0, qd0, phi0, e_ref0, None)
+        z0_n = la.safe_norm_seq(c0.r_q + ctl.task_error_terms(ctrl, c0.e_p, c0.e_phi))
+        r_q_c0, e_p_c0, e_phi_c0 = c0.r_q, c0.e_p, c0.e_phi
     n_after = jnp.maximum(acc["n_after"], 1.0)
-    phi0 = (1.0 - e_phi_c0[0]) ** 2 if ctrl.m == 6 else zero
+    phi0_m = (1.0 - e_phi_c0[0]) ** 2 if m == 6 else zero
+    margin_final = jnp.minimum(state.q[0] - q_min[0], q_max[0] - state.q[0])
+    for j in range(1, n):
+        margin_final = jnp.minimum(margin_final, jnp.minimum(state.q[j] - q_min[j],
+                                                             q_max[j] - state.q[j]))
     metrics = Metrics(
         e_p_rms=jnp.sqrt(acc["e_p_sq"] / n_after), e_p_max=acc["e_p_max"],
         e_p_final=acc["last"][0],
@@ -467,20 +604,23 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
         e_eps_final=acc["last"][1],
         one_minus_eta_max=acc["ome_max"], one_minus_eta_final=acc["last"][2],
         e_N_rms=jnp.sqrt(acc["e_N_sq"] / n_after), e_N_max=acc["e_N_max"],
-        z_sup=acc["z_sup"], z0=la.safe_norm(z_c0),
-        V0=ctl.lyapunov(model, ctrl, q0, r_q_c0, e_p_c0, e_phi_c0), phi0=phi0,
+        z_sup=acc["z_sup"], z0=z0_n,
+        V0=ctl.lyapunov(model, ctrl, jnp.stack(q0), jnp.stack(list(r_q_c0)),
+                        jnp.stack(list(e_p_c0)), jnp.stack(list(e_phi_c0))),
+        phi0=phi0_m,
         tau_peak=acc["tau_peak"], tau_excess=acc["tau_excess"],
         tracking_cost=acc["cost_p"], tracking_cost_o=acc["cost_o"], torque_cost=acc["cost_tau"],
         manipulability_min=jnp.min(manip), manipulability_final=manip[-1],
         sigma_min=jnp.min(sig), joint_margin_min=acc["margin"],
-        joint_margin_final=subtasks.joint_limit_margin(plant, state[0][0]),
+        joint_margin_final=margin_final,
         e_eta_min=acc["e_eta_min"],
         assumption_frac=acc["a_held"] / cfg.n_steps, assumption_ratio_max=acc["a_ratio"],
-        t_fail=t_fail,
+        t_fail=state.t_fail,
     )
     traces = {}
     if cfg.traces != "none":
         traces = dict(rows)
         traces["sigma_min"] = sig
         traces["manipulability"] = manip
-    return Result(metrics, status, traces)
+    return Result(metrics, state.status, traces)
+
