@@ -50,7 +50,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--samples", type=int, default=256)
     s.add_argument("--uncertainty", type=float, default=0.2)
     s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--chunk", type=int, default=128, help="samples per compiled batch")
+    s.add_argument("--chunk", type=int, default=1024,
+                   help="samples per compiled batch, split over the devices (default 1024)")
     s.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
     s.add_argument("--spec-p", type=float, default=1e-3,
                    help="spec: ||e_p|| after T_s below this (m) for the success probability")
@@ -211,17 +212,12 @@ COMMANDS = {"simulate": cmd_simulate, "selfmotion": cmd_selfmotion,
             "montecarlo": cmd_montecarlo, "tune": cmd_tune}
 
 
-# XLA:CPU's older loop emitters compile the closed loop 1.5-2x faster here and run it as
-# fast or faster (benchmarks/RESULTS.md); XLA reads the flag when the CPU backend starts,
-# so it is set before anything runs. A user's own XLA_FLAGS setting of it wins.
-FAST_XLA_FLAG = "--xla_cpu_use_fusion_emitters=false"
-
-
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    import os
-    if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
-        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + FAST_XLA_FLAG).strip()
+    # One XLA host device per core and the faster-compiling loop emitters, unless the
+    # user's XLA_FLAGS says otherwise (jaxrobust.xla_setup); before the backend starts.
+    from jaxrobust.xla_setup import configure_host
+    configure_host()
     import jax
     jax.config.update("jax_enable_x64", not getattr(args, "float32", False))
     from jaxrobust.scenario import ConfigError

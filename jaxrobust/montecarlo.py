@@ -212,6 +212,7 @@ def run(scn: S.Scenario, spec: perturb.Spec, n_samples: int, seed: int, out, *,
     devices = list(jax.local_devices() if devices is None else devices)
     nd = len(devices)
     chunk = max(nd, (chunk // nd) * nd)  # divisible by the device count
+    chunk = min(chunk, -(-n_samples // nd) * nd)  # no padding beyond what one chunk needs
     cfg = mc_rollout_config(scn)
     manifest = _manifest(scn, spec, n_samples, seed, chunk, cfg)
     man_path = out / "manifest.json"

@@ -262,7 +262,7 @@ def _batch_anchor(dtype, *trees):
     return jnp.where(s == s, jnp.zeros((), dtype), jnp.zeros((), dtype))
 
 
-_KINEMATIC_FIELDS = ("a", "alpha", "d", "offset", "base_p", "base_R", "tool_p", "tool_R")
+KINEMATIC_FIELDS = ("a", "alpha", "d", "offset", "base_p", "base_R", "tool_p", "tool_R")
 
 
 def _same_kinematics(plant: Robot, model: Robot) -> bool:
@@ -271,7 +271,7 @@ def _same_kinematics(plant: Robot, model: Robot) -> bool:
     frames per stage. Decided at trace time, on object identity; equal values held in
     other arrays are merely not shared."""
     return plant.convention == model.convention and all(
-        getattr(plant, f) is getattr(model, f) for f in _KINEMATIC_FIELDS)
+        getattr(plant, f) is getattr(model, f) for f in KINEMATIC_FIELDS)
 
 
 def _entries(x):

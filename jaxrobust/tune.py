@@ -174,6 +174,10 @@ def loss_function(scn: S.Scenario, base: ctl.Gains, mask: Params, obj: Objective
     duration = cfg.n_steps * cfg.dt
 
     def per_sample(gains, plant, dist, init, key):
+        # The batch's plants are Monte Carlo draws, which perturb inertials, friction and
+        # payload, never the geometry: give them the model's geometry arrays, so that the
+        # rollout computes one set of frames per stage for both (rollout._same_kinematics).
+        plant = plant.replace(**{f: getattr(scn.model, f) for f in ro.KINEMATIC_FIELDS})
         res = ro.rollout(plant, scn.model, gains, scn.trajectory, dist, init, cfg,
                          scn.controller, key=key, noise=scn.noise, obstacles=scn.obstacles)
         return sample_costs(res.metrics, res.status, obj, duration, n), res.metrics, res.status

@@ -2,7 +2,11 @@
 
 import argparse
 
-import jax
+from jaxrobust.xla_setup import configure_host
+
+configure_host()  # one XLA host device per core, before JAX starts its CPU backend
+
+import jax  # noqa: E402
 
 
 def parse(description: str, samples: int = 32, duration: float = 4.0):

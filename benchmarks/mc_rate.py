@@ -1,0 +1,95 @@
+"""The Monte Carlo rate users get: ``jaxrobust montecarlo`` itself, timed from outside.
+
+Runs the command (default settings: every core as an XLA host device, the default
+chunk) on the PUMA paper scenario, float64, 1 s at dt = 1 ms, once with 64 and
+once with 4160 samples, each in a fresh process, and reports
+
+* the *marginal* rate ``(4160 - 64) x 1000 / (wall(4160) - wall(64))`` sample-steps/s:
+  what one more sample costs, with start-up, compile and report writing cancelled;
+* the engine's own figures from each run's ``summary.json`` (compile and run time);
+* the peers of :mod:`peers` (a NumPy closed loop and Pinocchio + NumPy, one sample at a
+  time, each first checked to agree with the JAX rollout), measured in the same run.
+
+    python benchmarks/mc_rate.py                 # full run (~2 min here)
+    python benchmarks/mc_rate.py --samples 64 1088 --no-peers   # quicker
+
+Writes ``benchmarks/results/mc_rate.json`` and prints a table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+
+
+def run_cli(samples, duration, dt, extra, out):
+    cmd = [sys.executable, "-m", "jaxrobust.cli", "montecarlo", "--samples", str(samples),
+           "--duration", str(duration), "--dt", str(dt), "--no-progress", "--out", str(out),
+           *extra]
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise SystemExit(f"{' '.join(cmd)} failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
+    timing = json.loads((Path(out) / "summary.json").read_text())["timing"]
+    return dict(samples=samples, wall_s=wall, **timing, stdout_tail=proc.stdout[-400:])
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--samples", type=int, nargs=2, default=(64, 4160))
+    ap.add_argument("--duration", type=float, default=1.0)
+    ap.add_argument("--dt", type=float, default=1e-3)
+    ap.add_argument("--extra", default="", help="more montecarlo arguments, e.g. '--chunk 2048'")
+    ap.add_argument("--no-peers", action="store_true")
+    ap.add_argument("--out", default=str(HERE / "results" / "mc_rate.json"))
+    args = ap.parse_args()
+    extra = args.extra.split()
+    steps = int(round(args.duration / args.dt))
+    runs = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for n in args.samples:
+            print(f"[montecarlo --samples {n}] ...", flush=True)
+            runs.append(run_cli(n, args.duration, args.dt, extra, Path(tmp) / f"mc{n}"))
+    (a, b) = runs
+    marginal = (b["samples"] - a["samples"]) * steps / (b["wall_s"] - a["wall_s"])
+    engine = (b["samples"] - a["samples"]) * steps / (b["run_s"] - a["run_s"])
+    report = dict(
+        machine=dict(cpu=platform.processor() or platform.machine(), cores=os.cpu_count(),
+                     python=platform.python_version(), xla_flags=os.environ.get("XLA_FLAGS", ""),
+                     load_start=os.getloadavg()),
+        settings=dict(duration_s=args.duration, dt_s=args.dt, steps=steps, extra=args.extra),
+        runs=runs, marginal_sample_steps_per_s=marginal,
+        engine_marginal_sample_steps_per_s=engine)
+    if not args.no_peers:
+        from throughput import peers
+        print("[peers] ...", flush=True)
+        report["peers"] = peers(steps_check=200, steps_time=200, timer_repeats=3)
+    report["machine"]["load_end"] = os.getloadavg()
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(report, indent=2))
+    print(f"\n| samples | wall s | compile s | run s | engine sample-steps/s |\n|---|---|---|---|---|")
+    for r in runs:
+        print(f"| {r['samples']} | {r['wall_s']:.1f} | {r['compile_s']:.1f} | {r['run_s']:.1f} | "
+              f"{r.get('sample_steps_per_s', float('nan')):,.0f} |")
+    print(f"\nmarginal (wall): {marginal:,.0f} sample-steps/s; engine (run time): {engine:,.0f}")
+    for name, p in report.get("peers", {}).items():
+        if "sample_steps_per_s" in p:
+            print(f"peer {name}: {p['sample_steps_per_s']:,.0f} sample-steps/s "
+                  f"(agrees with JAX: {p['agrees_1e8']}) -> jaxrobust is "
+                  f"{marginal / p['sample_steps_per_s']:,.0f}x")
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,44 @@
+"""XLA:CPU settings of the command-line tools, applied before the CPU backend starts.
+
+No JAX here: :func:`configure_host` edits ``XLA_FLAGS`` in the environment, which
+XLA reads once, when the first computation creates the CPU backend. A flag that
+the user's own ``XLA_FLAGS`` already names is left as the user set it.
+
+* ``--xla_force_host_platform_device_count=N``, ``N`` = the cores this process may
+  run on: XLA:CPU runs one program on about one core, so ``montecarlo`` (which
+  splits each chunk over every local device with ``jax.shard_map``) would leave
+  the other cores idle (measured: 1.9-2.1x the sample-steps/s on two cores,
+  ``benchmarks/RESULTS.md``).
+* ``--xla_cpu_use_fusion_emitters=false``: XLA:CPU's older loop emitters compile
+  the closed loop 1.5-2x faster and run it as fast or faster.
+"""
+
+from __future__ import annotations
+
+import os
+
+FAST_FLAG = "--xla_cpu_use_fusion_emitters=false"
+
+
+def cores() -> int:
+    """Cores available to this process (its CPU affinity where the OS reports it)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def configure_host(devices: int | None = None, environ=None) -> str:
+    """Add this project's XLA:CPU flags to ``environ["XLA_FLAGS"]`` (default
+    ``os.environ``) unless they are already set; returns the resulting flags.
+    ``devices``: host devices to create (default :func:`cores`)."""
+    env = os.environ if environ is None else environ
+    flags = env.get("XLA_FLAGS", "")
+    extra = []
+    if "xla_force_host_platform_device_count" not in flags:
+        extra.append(f"--xla_force_host_platform_device_count={devices or cores()}")
+    if "xla_cpu_use_fusion_emitters" not in flags:
+        extra.append(FAST_FLAG)
+    if extra:
+        env["XLA_FLAGS"] = " ".join([flags, *extra]).strip()
+    return env.get("XLA_FLAGS", "")
