@@ -283,76 +283,191 @@ def merge(out, n_samples: int, chunk: int) -> dict:
     return merged
 
 
+def claim(mask, sub, covers: str) -> dict:
+    """One claim over the samples ``sub``: ``k`` of ``n`` satisfy ``mask``, with its
+    Clopper-Pearson 95 % interval and a sentence saying which samples it covers."""
+    mask, sub = np.asarray(mask, bool), np.asarray(sub, bool)
+    n, k = int(sub.sum()), int((mask & sub).sum())
+    return {"k": k, "n": n, "fraction": k / n if n else float("nan"),
+            "clopper_pearson_95": list(stats.clopper_pearson(k, n)), "covers": covers}
+
+
+def bound_curve(scn: S.Scenario, data: dict, cfg: ro.RolloutConfig):
+    """``(t (n_t,), bound (N, n_t))``: Theorem 1's hemisphere-form bound on ``||z_q(t)||``
+    of each sample at the trace times of ``data["trace_z"]`` (``stats.theorem_bound``
+    with each sample's ``m1, m2`` and ``V(0)`` upper bound, evaluated at ``t``)."""
+    g = scn.gains
+    n_t = np.asarray(data["trace_z"]).shape[1]
+    t = np.arange(n_t) * cfg.trace_every * cfg.dt
+    b, *_ = stats.theorem_bound(
+        np.asarray(data["m1"])[:, None], np.asarray(data["m2"])[:, None], np.asarray(g.K_p),
+        np.asarray(g.K_o), np.asarray(g.K_q), float(g.eps),
+        _V0_upper(data, scn.controller.m)[:, None], t[None, :], phi_bar=None,
+        task_m=scn.controller.m)
+    return t, b
+
+
+def pointwise_check(z, bound, t, ok):
+    """``||z_q(t)|| <= bound(t)`` at every trace time: ``(inside (N,), worst ratio
+    max_t z / bound (N,), first crossing time (N,), inf where none)``; a stopped sample
+    (``~ok``) is never inside."""
+    z, bound = np.asarray(z, float), np.asarray(bound, float)
+    viol = ~(z <= bound)  # NaN counts as a violation
+    crossed = viol.any(axis=1)
+    first = np.where(crossed, np.asarray(t)[np.argmax(viol, axis=1)], np.inf)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.max(z / bound, axis=1)
+    return ok & ~crossed, ratio, first
+
+
 def analyse(scn: S.Scenario, data: dict, cfg: ro.RolloutConfig, spec_p: float = 1e-3) -> dict:
-    """Statistics, the UUB check and the sensitivity ranking of merged results."""
+    """Statistics, the UUB check and the sensitivity ranking of merged results.
+
+    Every fraction is a :func:`claim` with its Clopper-Pearson interval. A stopped
+    sample (any ``stop_on`` flag) counts as a *failure* of each claim about the
+    closed loop's behaviour (inside the bound, (29) held, spec met, ...), never
+    dropped from its denominator; only the quantile tables cover the non-stopped
+    samples alone, and say so."""
     N = len(data["index"])
     status = data["status"].astype(np.int64)
     diverged = (status & ro.NONFINITE) != 0
     stopped = (status & cfg.stop_mask) != 0
     ok = ~stopped
+    n_ok = int(ok.sum())
+    every = np.ones(N, bool)
     g = scn.gains
     eps = float(g.eps)
     T_s = cfg.settle_time
     m_task = scn.controller.m
+    V0u = _V0_upper(data, m_task)
     bound_Ts, bound_inf, lam1, lam2, lam3 = stats.theorem_bound(
         data["m1"], data["m2"], np.asarray(g.K_p), np.asarray(g.K_o), np.asarray(g.K_q), eps,
-        _V0_upper(data, m_task), T_s, phi_bar=None, task_m=m_task)
+        V0u, T_s, phi_bar=None, task_m=m_task)
     phi_bar = (1.0 - np.minimum(data["m_e_eta_min"], 1.0)) ** 2
     paper_Ts, paper_inf, *_ = stats.theorem_bound(
         data["m1"], data["m2"], np.asarray(g.K_p), np.asarray(g.K_o), np.asarray(g.K_q), eps,
-        _V0_upper(data, m_task), T_s, phi_bar=phi_bar, task_m=m_task)
+        V0u, T_s, phi_bar=phi_bar, task_m=m_task)
     z_sup = data["m_z_sup"]
     inside = ok & (z_sup <= bound_Ts)
+    t_tr, bound_t = bound_curve(scn, data, cfg)
+    inside_pw, pw_ratio, pw_first = pointwise_check(data["trace_z"], bound_t, t_tr, ok)
     held = ok & (data["m_assumption_frac"] >= 1.0)
-    hemisphere = data["m_e_eta_min"] >= 0
+    pose = m_task == 6
+    hemisphere = ok & (data["m_e_eta_min"] >= 0)
+    # Sufficient for e_eta >= 0 throughout (so for the hemisphere form): V >= 2 (1 - e_eta),
+    # and while (29) holds and e_eta >= 0, V(t) <= max(V(0), lambda2' eps / lambda3); both
+    # below 2 keep e_eta > 0. V(0) <= lambda2' ||z(0)||^2 needs e_eta(0) >= 0 (phi0 <= 1).
+    c_ss = lam2 * eps / lam3
+    e_eta0_ok = (data["m_phi0"] <= 1.0) if "m_phi0" in data else np.ones(N, bool)
+    certified = held & (V0u < 2.0) & (c_ss < 2.0) & e_eta0_ok
     spec_met = ok & (data["m_e_p_max"] < spec_p)
     k_spec = int(spec_met.sum())
     cp = stats.clopper_pearson(k_spec, N)
-
-    def frac(mask, sub=None):
-        sub = np.ones(N, bool) if sub is None else sub
-        return float(mask[sub].mean()) if sub.any() else float("nan")
+    all_n = f"all {N} samples; a stopped sample counts as a failure"
+    claims = {
+        "stopped": claim(stopped, every, f"all {N} samples (any stop_on flag)"),
+        "diverged": claim(diverged, every, f"all {N} samples (non-finite state)"),
+        "inside_bound_at_Ts": claim(inside, every, all_n + "; sup_{t >= T_s} ||z_q|| vs "
+                                    "the bound at T_s"),
+        "inside_bound_pointwise": claim(
+            inside_pw, every, all_n + f"; ||z_q(t)|| vs bound(t) at every one of the "
+            f"{len(t_tr)} trace times (every {cfg.trace_every} steps) from t = 0"),
+        "assumption_29_held_throughout": claim(held, every, all_n),
+        "inside_bound_where_29_held": claim(
+            inside, held, "the samples where (29) held at every step (none of them stopped)"),
+        "inside_bound_where_29_failed": claim(
+            inside, ~held, "the samples where (29) failed at some step or that stopped; a "
+            "stopped one counts as a failure"),
+        "spec_met": claim(spec_met, every, all_n),
+    }
+    if pose:
+        claims["stayed_on_hemisphere"] = claim(hemisphere, every, all_n + "; observed "
+                                               "e_eta >= 0 at every step")
+        claims["hemisphere_certified"] = claim(
+            certified, every, all_n + "; sufficient condition e_eta(0) >= 0, V(0) < 2, "
+            "lambda2' eps / lambda3 < 2 and (29) held throughout (given the estimated m2)")
+    null_space = scn.model.dof > m_task
+    if null_space:
+        e_N = data["m_e_N_max"]
+        claims["e_N_inside_bound_at_Ts"] = claim(
+            ok & (e_N <= bound_Ts), every, all_n + "; sup_{t >= T_s} ||e_N|| vs Theorem 1's "
+            "bound at T_s (||e_N|| = ||(I - J+ J) r_q|| <= ||r_q|| <= ||z_q||, (24))")
+        claims["e_N_below_z_sup"] = claim(
+            ok & (e_N <= z_sup * (1 + 1e-9) + 1e-12), every,
+            all_n + "; the identity check ||e_N|| <= ||z_q|| after T_s")
+    mean_frac = data["m_assumption_frac"][ok]
 
     metric_names = ["e_p_rms", "e_p_max", "e_eps_rms", "e_eps_max", "one_minus_eta_max",
-                    "e_N_rms", "z_sup", "tau_peak", "tau_excess", "manipulability_min",
-                    "manipulability_final", "joint_margin_min", "joint_margin_final",
-                    "assumption_frac", "assumption_ratio_max"]
+                    "e_N_rms", "e_N_max", "z_sup", "tau_peak", "tau_excess",
+                    "manipulability_min", "manipulability_final", "joint_margin_min",
+                    "joint_margin_final", "assumption_frac", "assumption_ratio_max"]
+    k_stop = int(stopped.sum())
+    rho29 = stats.spearman_test(data["m_assumption_ratio_max"][ok], z_sup[ok])
     summary = {
         "samples": N,
         "status_counts": {name: int(((status & bit) != 0).sum())
                           for name, bit in ro.STATUS_BITS.items()},
         "diverged": int(diverged.sum()),
-        "stopped": int(stopped.sum()),
+        "stopped": k_stop,
+        "quantiles_cover": f"the {n_ok} non-stopped samples of {N}",
         "quantiles": {k: stats.quantiles(data[f"m_{k}"][ok]) for k in metric_names},
+        "claims": claims,
         "spec": {"e_p_max_after_Ts_below_m": spec_p, "met": k_spec,
-                 "probability": k_spec / N, "clopper_pearson_95": cp},
+                 "probability": k_spec / N, "clopper_pearson_95": cp,
+                 "covers": claims["spec_met"]["covers"]},
         "scenario_bound": {
-            "note": "P(new sample > sample max) <= epsilon with confidence 1 - beta",
-            **{f"epsilon_at_beta_{b:g}": stats.scenario_epsilon(N, b) for b in (0.05, 0.01, 1e-3)},
+            "note": "P(a new sample stops, or exceeds the maximum over the non-stopped "
+                    "samples) <= epsilon with confidence 1 - beta",
+            "covers": f"all {N} samples: the {k_stop} stopped ones count as exceeding (the "
+                      f"maximum is the ({k_stop} + 1)-th largest value, over the {n_ok} "
+                      "non-stopped samples)",
+            "discarded": k_stop,
+            **{f"epsilon_at_beta_{b:g}": stats.scenario_epsilon(N, b, k_stop)
+               for b in (0.05, 0.01, 1e-3)},
             "max_z_sup": float(np.max(z_sup[ok])) if ok.any() else float("nan"),
             "max_e_p_max": float(np.max(data["m_e_p_max"][ok])) if ok.any() else float("nan"),
         },
         "uub": {
             "theorem": "||z(t)|| <= sqrt(V(t)/lambda1), hemisphere form (phi <= ||e_eps||^2)",
+            "m1_m2_method": f"estimates, not certified bounds: per sample, min / max of the "
+                            f"eigenvalues of the plant's M(q) over the start and "
+                            f"{N_RANDOM_CONFIGS} random configurations in the joint box",
             "m1_min": float(np.min(data["m1"])), "m2_max": float(np.max(data["m2"])),
             "lambda3": float(np.min(lam3)),
             "bound_at_Ts": stats.quantiles(bound_Ts), "bound_limit": stats.quantiles(bound_inf),
             "paper_form_bound_limit_with_measured_phi": stats.quantiles(paper_inf),
-            "fraction_inside_bound": frac(inside, ok),
-            "assumption_29_held_throughout": frac(held, ok),
-            "assumption_29_mean_fraction_of_time": float(np.mean(data["m_assumption_frac"][ok]))
+            "fraction_inside_bound": claims["inside_bound_at_Ts"]["fraction"],
+            "fraction_inside_bound_pointwise": claims["inside_bound_pointwise"]["fraction"],
+            "pointwise_ratio_max": stats.quantiles(pw_ratio[ok]) if ok.any() else {},
+            "pointwise_first_crossing_s": stats.quantiles(pw_first[ok & np.isfinite(pw_first)]),
+            "assumption_29_held_throughout": claims["assumption_29_held_throughout"]["fraction"],
+            "assumption_29_mean_fraction_of_time": float(np.mean(mean_frac))
             if ok.any() else float("nan"),
-            "inside_bound_where_29_held": frac(inside, held),
-            "inside_bound_where_29_failed": frac(inside, ok & ~held),
-            "stayed_on_hemisphere": frac(hemisphere, ok),
+            "assumption_29_mean_fraction_of_time_ci95": list(stats.mean_interval(mean_frac)),
+            "assumption_29_mean_covers": f"the {n_ok} non-stopped samples (normal-approximation "
+                                         "interval of the mean)",
+            "inside_bound_where_29_held": claims["inside_bound_where_29_held"]["fraction"],
+            "inside_bound_where_29_failed": claims["inside_bound_where_29_failed"]["fraction"],
+            "stayed_on_hemisphere": claims["stayed_on_hemisphere"]["fraction"] if pose else None,
+            "hemisphere_certified": claims["hemisphere_certified"]["fraction"] if pose else None,
             "ratio_empirical_over_bound": stats.quantiles(z_sup[ok] / bound_Ts[ok])
             if ok.any() else {},
-            "spearman_assumption_ratio_vs_z_sup": stats.spearman(
-                data["m_assumption_ratio_max"][ok], z_sup[ok]),
+            "spearman_assumption_ratio_vs_z_sup": rho29["rho"],
+            "spearman_assumption_ratio_vs_z_sup_p": rho29["p_value"],
         },
     }
+    if null_space:
+        summary["sub_task"] = {
+            "null_space_dim": scn.model.dof - m_task,
+            "e_N_max_after_Ts": stats.quantiles(data["m_e_N_max"][ok]),
+            "e_N_over_bound_at_Ts": stats.quantiles(data["m_e_N_max"][ok] / bound_Ts[ok])
+            if ok.any() else {},
+            "inside_bound_at_Ts": claims["e_N_inside_bound_at_Ts"]["fraction"],
+            "below_z_sup": claims["e_N_below_z_sup"]["fraction"],
+        }
     summary["sensitivity"] = sensitivity(data, ok)
     per_sample = {"bound_Ts": bound_Ts, "bound_limit": bound_inf, "inside_bound": inside,
+                  "inside_bound_pointwise": inside_pw, "pointwise_ratio_max": pw_ratio,
                   "assumption_held": held, "spec_met": spec_met}
     return summary, per_sample
 
@@ -397,13 +512,30 @@ def variate_columns(data: dict) -> dict:
     return cols
 
 
-def sensitivity(data: dict, ok) -> list:
-    """Perturbations ranked by |Spearman rho| against ``z_sup`` and RMS ``||e_p||``."""
+def sensitivity(data: dict, ok, permutations: int = 2000, alpha: float = 0.05) -> list:
+    """Perturbations ranked by |Spearman rho| against ``z_sup`` and RMS ``||e_p||`` over the
+    non-stopped samples ``ok``, each with its permutation p-value and 95 % interval
+    (:func:`jaxrobust.stats.spearman_test`) and whether it is distinguishable from zero at
+    family-wise level ``alpha`` over all the parameters (Holm-Bonferroni)."""
+    cols = variate_columns(data)
+    if not cols:
+        return []
+    names = list(cols)
+    x = np.stack([cols[k][ok] for k in names])
+    tests = {}
+    for key, metric in (("z_sup", "m_z_sup"), ("e_p_rms", "m_e_p_rms")):
+        t = stats.spearman_test(x, data[metric][ok], permutations=permutations)
+        t["significant"] = stats.holm(t["p_value"], alpha)
+        tests[key] = t
     rows = []
-    for name, col in variate_columns(data).items():
-        rz = stats.spearman(col[ok], data["m_z_sup"][ok])
-        rp = stats.spearman(col[ok], data["m_e_p_rms"][ok])
-        rows.append({"parameter": name, "spearman_z_sup": rz, "spearman_e_p_rms": rp})
+    for j, name in enumerate(names):
+        row = {"parameter": name}
+        for key, t in tests.items():
+            row[f"spearman_{key}"] = float(t["rho"][j])
+            row[f"p_{key}"] = float(t["p_value"][j])
+            row[f"ci95_{key}"] = [float(t["ci95_low"][j]), float(t["ci95_high"][j])]
+            row[f"significant_{key}"] = bool(t["significant"][j])
+        rows.append(row)
     rows.sort(key=lambda r: -abs(np.nan_to_num(r["spearman_z_sup"])))
     return rows
 
@@ -415,7 +547,8 @@ def per_sample_table(data: dict, per: dict) -> dict:
             cols[k[2:]] = v
     cols["m1"], cols["m2"] = data["m1"], data["m2"]
     cols["payload_kg"] = data["payload"]
-    for k in ("bound_Ts", "bound_limit", "inside_bound", "assumption_held", "spec_met"):
+    for k in ("bound_Ts", "bound_limit", "inside_bound", "inside_bound_pointwise",
+              "pointwise_ratio_max", "assumption_held", "spec_met"):
         cols[k] = per[k].astype(float) if per[k].dtype == bool else per[k]
     cols.update(variate_columns(data))
     return cols
@@ -463,6 +596,13 @@ def write_report(out, scn, spec, data, summary, per, cfg, timing, seed,
     if ok.any():
         figs["envelopes"] = plots.envelopes(t, series, out / "envelopes.png",
                                             title=f"Error envelopes over {ok.sum()} samples")
+    if ok.any():
+        tb, bound_t = bound_curve(scn, data, cfg)
+        figs["pointwise_bound"] = plots.envelopes(
+            tb, {r"$\|z_q(t)\|$ / bound$(t)$": data["trace_z"][ok] / bound_t[ok]},
+            out / "pointwise_bound.png",
+            title=f"Theorem 1 pointwise: ||z_q(t)|| over bound(t), {ok.sum()} samples "
+                  "(inside while < 1)")
     bound_med = float(np.median(per["bound_Ts"]))
     figs["bound_histogram"] = plots.histogram(
         data["m_z_sup"][ok], out / "ultimate_bound_histogram.png",
@@ -506,18 +646,32 @@ def _fmt(x):
     return "n/a" if x is None or (isinstance(x, float) and not np.isfinite(x)) else f"{x:.3g}"
 
 
+def _ci(c: dict) -> str:
+    """``k/n = f (95 % CI [lo, hi])`` of a :func:`claim`."""
+    if not c["n"]:
+        return "n/a (no samples)"
+    lo, hi = c["clopper_pearson_95"]
+    return f"{c['k']}/{c['n']} = {c['fraction']:.1%} (95 % CI [{lo:.1%}, {hi:.1%}])"
+
+
 def render_report(scn, s, cfg) -> str:
     u = s["uub"]
+    c = s["claims"]
+    N = s["samples"]
     lines = [
         f"# Monte Carlo robustness report: {scn.model.name}, {scn.controller.task} task",
         "",
-        f"{s['samples']} samples, perturbation level {s['perturbation']['uncertainty']:.0%} "
+        f"{N} samples, perturbation level {s['perturbation']['uncertainty']:.0%} "
         f"about the {s['perturbation']['plant_set']!r} plant set "
         f"(see `summary.json` for the full spec), {cfg.n_steps} RK4 steps of {cfg.dt:g} s, "
-        f"T_s = {cfg.settle_time:g} s. Diverged: {s['diverged']}; stopped (any stop flag): "
-        f"{s['stopped']}; status counts: {s['status_counts']}.",
+        f"T_s = {cfg.settle_time:g} s. Diverged: {_ci(c['diverged'])}; stopped (any stop "
+        f"flag): {_ci(c['stopped'])}; status counts: {s['status_counts']}.",
         "",
-        "## Errors after the transient (non-stopped samples)",
+        "Every fraction below counts all samples, with its Clopper-Pearson 95 % interval; a "
+        "stopped sample counts as a failure of the claim (`summary.json` `claims` says which "
+        "samples each covers). Quantiles cover the non-stopped samples only.",
+        "",
+        f"## Errors after the transient ({s['quantiles_cover']})",
         "",
         "| metric | p5 | median | p95 | max |",
         "|---|---|---|---|---|",
@@ -531,43 +685,84 @@ def render_report(scn, s, cfg) -> str:
         "",
         "## Specification and confidence",
         "",
-        f"P(max ||e_p|| after T_s < {sp['e_p_max_after_Ts_below_m']:g} m) = "
-        f"{sp['probability']:.4f} ({sp['met']}/{s['samples']}), Clopper-Pearson 95 % interval "
-        f"[{sp['clopper_pearson_95'][0]:.4f}, {sp['clopper_pearson_95'][1]:.4f}].",
+        f"P(max ||e_p|| after T_s < {sp['e_p_max_after_Ts_below_m']:g} m): "
+        f"{_ci(c['spec_met'])}.",
         "",
-        f"Scenario bound: a new sample exceeds this run's maximum sup ||z_q|| "
-        f"({_fmt(sb['max_z_sup'])}) with probability at most "
+        f"Scenario bound (covers {sb['covers']}): a new sample stops or exceeds this run's "
+        f"maximum sup ||z_q|| ({_fmt(sb['max_z_sup'])}) with probability at most "
         f"{sb['epsilon_at_beta_0.01']:.2e} at 99 % confidence "
         f"({sb['epsilon_at_beta_0.001']:.2e} at 99.9 %).",
         "",
         "## The UUB claim, sample by sample",
         "",
-        f"Theorem 1 (derived from (36) and (39), hemisphere form; `m1, m2` estimated per "
-        f"sample over the start and {N_RANDOM_CONFIGS} random configurations: m1 >= "
-        f"{u['m1_min']:.3g}, m2 <= {u['m2_max']:.3g}; lambda3 = {u['lambda3']:.3g}) gives a "
-        f"median bound {_fmt(u['bound_at_Ts']['p50'])} on ||z_q|| at T_s "
-        f"(limit {_fmt(u['bound_limit']['p50'])}; the paper's form with the measured "
-        f"phi = (1 - e_eta)^2: {_fmt(u['paper_form_bound_limit_with_measured_phi']['p50'])}).",
+        f"Theorem 1 (derived from (36) and (39), hemisphere form; lambda3 = "
+        f"{u['lambda3']:.3g}; `m1, m2` are estimates: per sample, the extreme eigenvalues of "
+        f"the plant's M(q) over the start and {N_RANDOM_CONFIGS} random configurations, not "
+        f"certified bounds; smallest m1 estimated {u['m1_min']:.3g}, largest m2 estimated "
+        f"{u['m2_max']:.3g}) gives a median bound {_fmt(u['bound_at_Ts']['p50'])} on "
+        f"||z_q|| at T_s (limit {_fmt(u['bound_limit']['p50'])}; the paper's form with the "
+        f"measured phi = (1 - e_eta)^2: "
+        f"{_fmt(u['paper_form_bound_limit_with_measured_phi']['p50'])}).",
         "",
-        f"- empirical ultimate bound inside the theorem's: {u['fraction_inside_bound']:.1%} of "
-        f"samples (empirical / bound: median {_fmt(u['ratio_empirical_over_bound'].get('p50'))},"
+        f"- sup_(t >= T_s) ||z_q|| inside the bound at T_s: {_ci(c['inside_bound_at_Ts'])} "
+        f"(empirical / bound: median {_fmt(u['ratio_empirical_over_bound'].get('p50'))},"
         f" max {_fmt(u['ratio_empirical_over_bound'].get('max'))})",
-        f"- assumption (29) held at every step in {u['assumption_29_held_throughout']:.1%} of "
-        f"samples; on average it held {u['assumption_29_mean_fraction_of_time']:.1%} of the time",
-        f"- inside the bound where (29) held throughout: {_fmt(u['inside_bound_where_29_held'])};"
-        f" where it failed: {_fmt(u['inside_bound_where_29_failed'])}",
+        f"- ||z_q(t)|| inside bound(t) at every trace time from t = 0 (pointwise, as Theorem 1 "
+        f"states it): {_ci(c['inside_bound_pointwise'])} (max over t of ||z_q|| / bound: "
+        f"median {_fmt(u['pointwise_ratio_max'].get('p50'))}, max "
+        f"{_fmt(u['pointwise_ratio_max'].get('max'))})",
+        f"- assumption (29) held at every step: {_ci(c['assumption_29_held_throughout'])}; "
+        f"on average it held {u['assumption_29_mean_fraction_of_time']:.1%} of the time "
+        f"(95 % CI [{u['assumption_29_mean_fraction_of_time_ci95'][0]:.1%}, "
+        f"{u['assumption_29_mean_fraction_of_time_ci95'][1]:.1%}], "
+        f"{u['assumption_29_mean_covers']})",
+        f"- inside the bound where (29) held throughout: {_ci(c['inside_bound_where_29_held'])};"
+        f" where it failed or the sample stopped: {_ci(c['inside_bound_where_29_failed'])}",
         f"- Spearman(worst (29) ratio, sup ||z_q||) = "
-        f"{_fmt(u['spearman_assumption_ratio_vs_z_sup'])}; stayed on e_eta >= 0: "
-        f"{_fmt(u['stayed_on_hemisphere'])}",
+        f"{_fmt(u['spearman_assumption_ratio_vs_z_sup'])} (permutation p = "
+        f"{_fmt(u['spearman_assumption_ratio_vs_z_sup_p'])})",
+    ]
+    if "stayed_on_hemisphere" in c:
+        lines += [
+            f"- the hemisphere form needs e_eta >= 0 throughout: observed in "
+            f"{_ci(c['stayed_on_hemisphere'])}; certified (e_eta(0) >= 0, V(0) < 2, "
+            f"lambda2' eps / lambda3 < 2 and (29) held throughout) in "
+            f"{_ci(c['hemisphere_certified'])}"]
+    if "sub_task" in s:
+        st = s["sub_task"]
+        lines += [
+            "",
+            f"## Sub-task error e_N (null space of dimension {st['null_space_dim']})",
+            "",
+            "The paper's UUB claim for e_N follows from (24): ||e_N|| = ||(I - J+ J) r_q|| <= "
+            "||r_q|| <= ||z_q||, so Theorem 1's bound covers it.",
+            "",
+            f"- sup_(t >= T_s) ||e_N||: median {_fmt(st['e_N_max_after_Ts']['p50'])}, max "
+            f"{_fmt(st['e_N_max_after_Ts']['max'])} (over bound at T_s: max "
+            f"{_fmt(st['e_N_over_bound_at_Ts'].get('max'))})",
+            f"- inside Theorem 1's bound at T_s: {_ci(c['e_N_inside_bound_at_Ts'])}",
+            f"- below sup ||z_q|| (the identity (24)): {_ci(c['e_N_below_z_sup'])}",
+        ]
+    n_ok = s["claims"]["stopped"]["n"] - s["claims"]["stopped"]["k"]
+    lines += [
         "",
-        "## Sensitivity (Spearman rank correlation)",
+        f"## Sensitivity (Spearman rank correlation over the {n_ok} non-stopped samples)",
         "",
-        "| perturbation | vs sup ||z_q|| | vs RMS ||e_p|| |",
-        "|---|---|---|",
+        "p: two-sided permutation p-value (2000 permutations); *: distinguishable from zero "
+        "at 5 % family-wise over all the parameters (Holm-Bonferroni).",
+        "",
+        "| perturbation | vs sup ||z_q|| | p | vs RMS ||e_p|| | p |",
+        "|---|---|---|---|---|",
     ]
     for r in s["sensitivity"][:15]:
-        lines.append(f"| {r['parameter']} | {_fmt(r['spearman_z_sup'])} | "
-                     f"{_fmt(r['spearman_e_p_rms'])} |")
+        star_z = "*" if r.get("significant_z_sup") else ""
+        star_p = "*" if r.get("significant_e_p_rms") else ""
+        lines.append(f"| {r['parameter']} | {_fmt(r['spearman_z_sup'])}{star_z} | "
+                     f"{_fmt(r.get('p_z_sup'))} | {_fmt(r['spearman_e_p_rms'])}{star_p} | "
+                     f"{_fmt(r.get('p_e_p_rms'))} |")
+    n_sig = sum(bool(r.get("significant_z_sup")) for r in s["sensitivity"])
+    lines += ["", f"{n_sig} of {len(s['sensitivity'])} correlations with sup ||z_q|| are "
+              "distinguishable from zero at this sample size."]
     lines += ["", "## Figures", ""]
     for k, f in s["figures"].items():
         lines.append(f"![{k}]({f})")
@@ -614,10 +809,11 @@ def main(args, scn: S.Scenario) -> int:
                             resume=args.resume, progress=not args.no_progress)
     summary, per = analyse(scn, data, cfg, spec_p=args.spec_p)
     write_report(out, scn, spec, data, summary, per, cfg, timing, args.seed)
-    u = summary["uub"]
+    u, c = summary["uub"], summary["claims"]
     print(f"diverged {summary['diverged']}/{summary['samples']}; median sup||z|| after T_s "
           f"{summary['quantiles']['z_sup']['p50']:.3g} vs Theorem 1 bound "
-          f"{u['bound_at_Ts']['p50']:.3g}; inside bound {u['fraction_inside_bound']:.1%}; "
-          f"(29) held throughout in {u['assumption_29_held_throughout']:.1%}")
+          f"{u['bound_at_Ts']['p50']:.3g}; inside the bound at T_s "
+          f"{_ci(c['inside_bound_at_Ts'])}, pointwise {_ci(c['inside_bound_pointwise'])}; "
+          f"(29) held throughout {_ci(c['assumption_29_held_throughout'])}")
     print(f"wrote {out / 'report.md'}, summary.json, samples.npz, samples.csv and figures")
     return 0

@@ -7,8 +7,13 @@
   rollout exceeds the sample maximum is ``<= epsilon`` with confidence
   ``1 - beta`` when ``N >= ln(1/beta) / ln(1/(1 - epsilon))``, i.e.
   ``epsilon = 1 - beta^(1/N)`` (Campi & Garatti's scenario bound for a single
-  scalar; equivalently the order statistic of the maximum).
-* :func:`spearman`: rank correlation (average ranks for ties).
+  scalar; equivalently the order statistic of the maximum). With ``k`` samples
+  discarded (stopped samples, counted as exceeding), the maximum of the other
+  ``N - k`` is the ``(k + 1)``-th largest value, and ``epsilon`` solves
+  ``P(Binomial(N, epsilon) <= k) = beta``.
+* :func:`spearman`: rank correlation (average ranks for ties);
+  :func:`spearman_test`: its permutation p-value and a Fisher-z interval;
+  :func:`holm`: which of several p-values stay significant (Holm-Bonferroni).
 * :func:`theorem_bound`: the ultimate bound of Theorem 1, derived from (36) and (39).
 """
 
@@ -45,9 +50,18 @@ def clopper_pearson(k: int, n: int, confidence: float = 0.95) -> tuple[float, fl
     return (lo, hi)
 
 
-def scenario_epsilon(n: int, beta: float) -> float:
-    """Smallest ``epsilon`` that ``n`` samples support at confidence ``1 - beta``."""
-    return 1.0 - beta ** (1.0 / n) if n > 0 else 1.0
+def scenario_epsilon(n: int, beta: float, discarded: int = 0) -> float:
+    """Smallest ``epsilon`` that ``n`` samples support at confidence ``1 - beta`` for the
+    statement "a new sample exceeds the ``(discarded + 1)``-th largest of the ``n``".
+
+    The exceedance probability of that order statistic is ``Beta(k + 1, n - k)``
+    distributed (``k = discarded``; distribution-free), so ``epsilon`` is its
+    ``1 - beta`` quantile; ``k = 0`` gives ``1 - beta^(1/n)``."""
+    if n <= 0 or discarded >= n:
+        return 1.0
+    if discarded == 0:
+        return 1.0 - beta ** (1.0 / n)
+    return _beta_ppf(1.0 - beta, discarded + 1, n - discarded)
 
 
 def scenario_samples(epsilon: float, beta: float) -> int:
@@ -77,6 +91,80 @@ def spearman(x, y) -> float:
     if sx == 0 or sy == 0:
         return float("nan")
     return float(np.mean((rx - rx.mean()) * (ry - ry.mean())) / (sx * sy))
+
+
+def spearman_test(x, y, permutations: int = 2000, seed: int = 0) -> dict:
+    """Spearman's rho of ``y (n,)`` against each row of ``x (k, n)`` (or one ``x (n,)``),
+    with its two-sided permutation p-value under "no association" and a 95 % interval.
+
+    Returns arrays (or scalars for one ``x``) ``rho``, ``p_value`` (``(1 + #{|rho_perm| >=
+    |rho|}) / (1 + permutations)``, exact for any ``n``; the same ``permutations`` of
+    ``y``'s ranks for every row) and ``ci95_low``, ``ci95_high`` (Fisher's z with
+    Bonett & Wright's variance ``(1 + rho^2 / 2) / (n - 3)``; approximate). A constant
+    row has ``rho = p = NaN``. Samples where ``y`` or any row is non-finite are dropped."""
+    x = np.asarray(x, float)
+    one = x.ndim == 1
+    x = np.atleast_2d(x)
+    y = np.asarray(y, float)
+    ok = np.isfinite(y) & np.all(np.isfinite(x), axis=0)
+    x, y = x[:, ok], y[ok]
+    n, k = len(y), x.shape[0]
+    nan = np.full(k, np.nan)
+    out = {"rho": nan.copy(), "p_value": nan.copy(), "ci95_low": nan.copy(),
+           "ci95_high": nan.copy(), "n": n}
+    if n >= 3:
+        ry = _ranks(y)
+        ry = ry - ry.mean()
+        rx = np.stack([_ranks(row) for row in x])
+        rx = rx - rx.mean(axis=1, keepdims=True)
+        sx = np.sqrt(np.mean(rx**2, axis=1))
+        sy = np.sqrt(np.mean(ry**2))
+        good = (sx > 0) & (sy > 0)
+        if good.any():
+            denom = n * np.where(good, sx, 1.0) * (sy if sy > 0 else 1.0)
+            rho = rx @ ry / denom
+            rng = np.random.default_rng(seed)
+            perm = rng.permuted(np.broadcast_to(ry, (permutations, n)), axis=1)
+            rho_p = (perm @ rx.T) / denom  # (permutations, k)
+            exceed = np.sum(np.abs(rho_p) >= np.abs(rho) * (1 - 1e-12), axis=0)
+            p = (1.0 + exceed) / (1.0 + permutations)
+            r = np.clip(rho, -1 + 1e-15, 1 - 1e-15)
+            if n > 3:
+                se = np.sqrt((1 + r**2 / 2) / (n - 3))
+                lo, hi = np.tanh(np.arctanh(r) - 1.96 * se), np.tanh(np.arctanh(r) + 1.96 * se)
+            else:
+                lo, hi = np.full(k, -1.0), np.full(k, 1.0)
+            for key, v in (("rho", rho), ("p_value", p), ("ci95_low", lo), ("ci95_high", hi)):
+                out[key] = np.where(good, v, np.nan)
+    if one:
+        return {key: (float(v[0]) if key != "n" else v) for key, v in out.items()}
+    return out
+
+
+def holm(p_values, alpha: float = 0.05):
+    """Holm-Bonferroni: ``(m,)`` booleans, True where a hypothesis is rejected at family-wise
+    level ``alpha`` (NaN p-values are never rejected and do not count)."""
+    p = np.asarray(p_values, float)
+    out = np.zeros(p.shape, bool)
+    idx = np.flatnonzero(np.isfinite(p))
+    m = len(idx)
+    for rank, j in enumerate(idx[np.argsort(p[idx], kind="stable")]):
+        if p[j] > alpha / (m - rank):
+            break
+        out[j] = True
+    return out
+
+
+def mean_interval(x, confidence_z: float = 1.96) -> tuple[float, float]:
+    """Normal-approximation 95 % interval of the mean of ``x`` (NaN if empty)."""
+    x = np.asarray(x, float)
+    x = x[np.isfinite(x)]
+    if x.size == 0:
+        return (float("nan"), float("nan"))
+    if x.size == 1:
+        return (float(x[0]), float(x[0]))
+    h = confidence_z * x.std(ddof=1) / np.sqrt(x.size)
+    return (float(x.mean() - h), float(x.mean() + h))
 
 
 def quantiles(x, qs=(5, 50, 95)) -> dict:
