@@ -418,9 +418,10 @@ def analyse(scn: S.Scenario, data: dict, cfg: ro.RolloutConfig, spec_p: float = 
         "scenario_bound": {
             "note": "P(a new sample stops, or exceeds the maximum over the non-stopped "
                     "samples) <= epsilon with confidence 1 - beta",
-            "covers": f"all {N} samples: the {k_stop} stopped ones count as exceeding (the "
-                      f"maximum is the ({k_stop} + 1)-th largest value, over the {n_ok} "
-                      "non-stopped samples)",
+            "covers": (f"all {N} samples: the {k_stop} stopped ones count as exceeding (the "
+                       f"maximum over the {n_ok} non-stopped samples is the "
+                       f"{k_stop + 1}-th largest value)") if k_stop else
+                      f"all {N} samples (none stopped)",
             "discarded": k_stop,
             **{f"epsilon_at_beta_{b:g}": stats.scenario_epsilon(N, b, k_stop)
                for b in (0.05, 0.01, 1e-3)},

@@ -271,10 +271,20 @@ def draw(spec: Spec, seed: int, i, model: Robot, disturbance: ro.Disturbance,
     spurious sensitivities."""
     n = model.dof
     dtype = init.q.dtype
+    act = active(spec, model, dtype)
+    v = variates(spec, seed, i, n, disturbance.amplitude.shape[1], dtype)
+    v = {k: x * act[k] if k in act else x for k, x in v.items()}
+    return (v, *apply(spec, v, model, disturbance, init))
+
+
+def active(spec: Spec, model: Robot, dtype=jnp.float64) -> dict:
+    """``name -> 0/1 array`` (broadcasting against the variate): 0 where a draw would act on
+    a parameter the unperturbed plant does not have (zero mass, no armature, no sigmoid
+    friction). Variates not named are active everywhere."""
     base = plant_base(spec, model)
     has = lambda x: (jnp.abs(x) > 0).astype(dtype)
     inert = has(jnp.sum(jnp.abs(base.inertia), axis=(1, 2)))
-    active = {
+    return {
         "mass": has(base.mass), "com": has(base.mass)[:, None],
         "armature": has(base.armature),
         "friction": has(jnp.abs(base.viscous) + jnp.abs(base.coulomb_pos)
@@ -282,9 +292,6 @@ def draw(spec: Spec, seed: int, i, model: Robot, disturbance: ro.Disturbance,
         "friction_shape": has(base.sigmoid_phi1)[:, None],
         "inertia": inert, "inertia_tilt": inert,
     }
-    v = variates(spec, seed, i, n, disturbance.amplitude.shape[1], dtype)
-    v = {k: x * active[k] if k in active else x for k, x in v.items()}
-    return (v, *apply(spec, v, model, disturbance, init))
 
 
 def validity(nominal: Robot, plant_inertia, plant_mass) -> dict:

@@ -108,7 +108,7 @@ def test_report_text_carries_intervals_and_says_m1_m2_are_estimates(scn, cfg, tm
     text = montecarlo.render_report(scn, s, cfg)
     assert "m1 >=" not in text and "estimate" in text
     assert "15/16 = 93.8% (95 % CI [" in text
-    assert "stops or exceeds" in text and "1 stopped ones count as exceeding" in text
+    assert "stops or exceeds" in text and "the 1 stopped ones count as exceeding" in text
     assert "Holm" in text and "permutation" in text
     json.dumps(s, default=float)  # summary.json-able
 
