@@ -1,4 +1,4 @@
-"""``jaxrobust`` command line: simulate, selfmotion, montecarlo, tune.
+"""``jaxrobust`` command line: simulate, selfmotion, montecarlo, tune, worstcase.
 
 The CLI holds no numerics: it parses arguments, builds a scenario (all input
 validated there, before anything compiles), calls the library and writes
@@ -57,6 +57,32 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--plant-set", choices=["nominal", "akb"],
                    help="parameter set the plants start from (overrides perturbation.plant_set; "
                         "akb: Armstrong, Khatib & Burdick 1986, PUMA 560 only)")
+    s.add_argument("--no-progress", action="store_true")
+    s = sub.add_parser("worstcase", help="worst-case search over the Monte Carlo's "
+                       "perturbation box (projected gradient ascent through the rollout)")
+    _common(s, "runs/worstcase")
+    s.add_argument("--metric", choices=["z_sup", "e_p_max", "tau_peak", "assumption_ratio_max"],
+                   default="z_sup", help="what to maximise (default z_sup: sup ||z_q|| after "
+                   "T_s; e_p_max: max ||e_p|| after T_s; tau_peak; assumption_ratio_max: (29))")
+    s.add_argument("--starts", type=int, default=8, help="starts in the batch (default 8)")
+    s.add_argument("--corners", type=int, default=2,
+                   help="of which box corners (default 2: all +1, all -1)")
+    s.add_argument("--pool", type=int, help="random samples the other starts are the worst "
+                   "of (default 2 x starts)")
+    s.add_argument("--iterations", type=int, default=10)
+    s.add_argument("--lr", type=float, default=0.1,
+                   help="Adam step in box units, the box being [-1, 1] per variate (default 0.1)")
+    s.add_argument("--surrogate", choices=["lse", "metric"], default="lse",
+                   help="smooth surrogate of the max over time (log-sum-exp over the trace) "
+                        "or the metric itself")
+    s.add_argument("--temperature", type=float, default=0.05,
+                   help="log-sum-exp temperature relative to the trace's max (default 0.05)")
+    s.add_argument("--uncertainty", type=float, default=0.2)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--plant-set", choices=["nominal", "akb"],
+                   help="parameter set the plants start from (as for montecarlo)")
+    s.add_argument("--no-random", action="store_true",
+                   help="skip random sampling at equal rollouts (only the pool is drawn)")
     s.add_argument("--no-progress", action="store_true")
     s = sub.add_parser("tune", help="gradient tuning of the gains with optax")
     _common(s, "runs/tune")
@@ -202,13 +228,18 @@ def cmd_montecarlo(args) -> int:
     return montecarlo.main(args, _scenario(args))
 
 
+def cmd_worstcase(args) -> int:
+    from jaxrobust import worstcase
+    return worstcase.main(args, _scenario(args))
+
+
 def cmd_tune(args) -> int:
     from jaxrobust import tune
     return tune.main(args, _scenario(args))
 
 
 COMMANDS = {"simulate": cmd_simulate, "selfmotion": cmd_selfmotion,
-            "montecarlo": cmd_montecarlo, "tune": cmd_tune}
+            "montecarlo": cmd_montecarlo, "tune": cmd_tune, "worstcase": cmd_worstcase}
 
 
 # XLA:CPU's older loop emitters compile the closed loop 1.5-2x faster here and run it as

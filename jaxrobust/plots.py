@@ -212,3 +212,57 @@ def curves(x, ys: dict, path, xlabel="", ylabel="", title="", logx=False, logy=F
     ax.grid(alpha=0.3)
     ax.legend()
     return _save(fig, path)
+
+
+def search_history(scores, path, random_max=None, random_n=None, reference=None, ylabel="",
+                   title="Worst-case search"):
+    """``scores (iterations + 1, starts)``: each start's true metric per iteration (thin),
+    the best so far over all starts (thick), random sampling's maximum and a reference
+    (e.g. Theorem 1's bound) as horizontal lines. A stopped sample (``inf``) is drawn at
+    the top edge as a cross."""
+    s = np.asarray(scores, float)
+    it = np.arange(s.shape[0])
+    fin = s[np.isfinite(s)]
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for j in range(s.shape[1]):
+        ax.plot(it, np.where(np.isfinite(s[:, j]), s[:, j], np.nan), color="0.6", lw=0.8,
+                label="each start" if j == 0 else None)
+    best = np.maximum.accumulate(np.max(np.where(np.isfinite(s), s, np.nan), axis=1))
+    ax.plot(it, best, color="C0", lw=2, label="search: best so far")
+    if random_max is not None and np.isfinite(random_max):
+        ax.axhline(random_max, color="C1", ls="--",
+                   label=f"random sampling max ({random_n} rollouts) = {random_max:.3g}")
+    if reference is not None and np.isfinite(reference["value"]):
+        ax.axhline(reference["value"], color="C3", ls=":",
+                   label=f"{reference['name']} = {reference['value']:.3g}")
+    if (~np.isfinite(s)).any() and fin.size:
+        r, c = np.nonzero(~np.isfinite(s))
+        ax.plot(r, np.full(len(r), fin.max()), "rx", label="stopped")
+    if fin.size and fin.min() > 0:
+        ax.set_yscale("log")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
+def worst_case_traces(traces, bound_t, path, title="Worst plant found"):
+    """Scalar traces of one rollout: ``||z_q||`` with Theorem 1's ``bound(t)``, ``||e_p||``,
+    the (29) ratio and the peak torque, against ``traces["t"]``."""
+    t = traces["t"]
+    fig, axes = plt.subplots(3, 1, figsize=(7, 7), sharex=True)
+    a0, a1, a2 = axes
+    a0.semilogy(t, np.maximum(traces["z"], 1e-16), label=r"$\|z_q\|$")
+    a0.semilogy(t, np.maximum(bound_t, 1e-16), "k--", lw=0.8, label="Theorem 1 bound(t)")
+    a0.semilogy(t, np.maximum(traces["e_p"], 1e-16), label=r"$\|e_p\|$ [m]")
+    a0.set_title(title)
+    a1.plot(t, traces["ratio29"], label=r"$\|W\tilde\theta + \xi\| / \rho$ (29)")
+    a1.axhline(1.0, color="k", ls=":", lw=0.8)
+    a2.plot(t, traces["tau_max"], label=r"$\max_i |\tau_i|$ [N m]")
+    a2.set_xlabel("t [s]")
+    for a in axes:
+        a.grid(alpha=0.3)
+        a.legend(fontsize=8)
+    return _save(fig, path)
