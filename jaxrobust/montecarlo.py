@@ -513,15 +513,21 @@ def variate_columns(data: dict) -> dict:
     return cols
 
 
-def sensitivity(data: dict, ok, permutations: int = 2000, alpha: float = 0.05) -> list:
+def sensitivity(data: dict, ok, permutations: int | None = None, alpha: float = 0.05) -> list:
     """Perturbations ranked by |Spearman rho| against ``z_sup`` and RMS ``||e_p||`` over the
     non-stopped samples ``ok``, each with its permutation p-value and 95 % interval
     (:func:`jaxrobust.stats.spearman_test`) and whether it is distinguishable from zero at
-    family-wise level ``alpha`` over all the parameters (Holm-Bonferroni)."""
+    family-wise level ``alpha`` over all the parameters (Holm-Bonferroni).
+
+    ``permutations`` defaults to ``max(2000, 10 m / alpha)`` for ``m`` parameters, so the
+    smallest p-value a permutation test can give, ``1 / (permutations + 1)``, lies well
+    below Holm's first threshold ``alpha / m``."""
     cols = variate_columns(data)
     if not cols:
         return []
     names = list(cols)
+    if permutations is None:
+        permutations = max(2000, int(np.ceil(10 * len(names) / alpha)))
     x = np.stack([cols[k][ok] for k in names])
     tests = {}
     for key, metric in (("z_sup", "m_z_sup"), ("e_p_rms", "m_e_p_rms")):
@@ -530,7 +536,7 @@ def sensitivity(data: dict, ok, permutations: int = 2000, alpha: float = 0.05) -
         tests[key] = t
     rows = []
     for j, name in enumerate(names):
-        row = {"parameter": name}
+        row = {"parameter": name, "permutations": permutations}
         for key, t in tests.items():
             row[f"spearman_{key}"] = float(t["rho"][j])
             row[f"p_{key}"] = float(t["p_value"][j])
@@ -745,12 +751,13 @@ def render_report(scn, s, cfg) -> str:
             f"- below sup ||z_q|| (the identity (24)): {_ci(c['e_N_below_z_sup'])}",
         ]
     n_ok = s["claims"]["stopped"]["n"] - s["claims"]["stopped"]["k"]
+    perms = s["sensitivity"][0]["permutations"] if s["sensitivity"] else 0
     lines += [
         "",
         f"## Sensitivity (Spearman rank correlation over the {n_ok} non-stopped samples)",
         "",
-        "p: two-sided permutation p-value (2000 permutations); *: distinguishable from zero "
-        "at 5 % family-wise over all the parameters (Holm-Bonferroni).",
+        f"p: two-sided permutation p-value ({perms} permutations); *: distinguishable from "
+        "zero at 5 % family-wise over all the parameters (Holm-Bonferroni).",
         "",
         "| perturbation | vs sup ||z_q|| | p | vs RMS ||e_p|| | p |",
         "|---|---|---|---|---|",

@@ -124,9 +124,12 @@ def spearman_test(x, y, permutations: int = 2000, seed: int = 0) -> dict:
             denom = n * np.where(good, sx, 1.0) * (sy if sy > 0 else 1.0)
             rho = rx @ ry / denom
             rng = np.random.default_rng(seed)
-            perm = rng.permuted(np.broadcast_to(ry, (permutations, n)), axis=1)
-            rho_p = (perm @ rx.T) / denom  # (permutations, k)
-            exceed = np.sum(np.abs(rho_p) >= np.abs(rho) * (1 - 1e-12), axis=0)
+            exceed = np.zeros(k)
+            for start in range(0, permutations, 2000):  # blocks: bounded memory
+                m = min(2000, permutations - start)
+                perm = rng.permuted(np.broadcast_to(ry, (m, n)), axis=1)
+                rho_p = (perm @ rx.T) / denom  # (m, k)
+                exceed += np.sum(np.abs(rho_p) >= np.abs(rho) * (1 - 1e-12), axis=0)
             p = (1.0 + exceed) / (1.0 + permutations)
             r = np.clip(rho, -1 + 1e-15, 1 - 1e-15)
             if n > 3:
