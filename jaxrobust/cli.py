@@ -1,4 +1,4 @@
-"""``jaxrobust`` command line: simulate, selfmotion, montecarlo, tune.
+"""``jaxrobust`` command line: simulate, selfmotion, montecarlo (and merge), tune.
 
 The CLI holds no numerics: it parses arguments, builds a scenario (all input
 validated there, before anything compiles), calls the library and writes
@@ -58,6 +58,30 @@ def build_parser() -> argparse.ArgumentParser:
                    help="parameter set the plants start from (overrides perturbation.plant_set; "
                         "akb: Armstrong, Khatib & Burdick 1986, PUMA 560 only)")
     s.add_argument("--no-progress", action="store_true")
+    s.add_argument("--no-worst-traces", action="store_true",
+                   help="skip re-running the worst sample with full traces for its figures "
+                        "(one more compile)")
+    d = s.add_argument_group(
+        "several processes (jax.distributed)",
+        "each process runs its share of the chunks on its local devices into the shared "
+        "--out; process 0 merges once every chunk is there. Give the three flags, or "
+        "--distributed where JAX detects the job (SLURM: srun; JAX_COORDINATOR_ADDRESS)")
+    d.add_argument("--coordinator", metavar="HOST:PORT",
+                   help="address of process 0, which hosts the job's coordination service")
+    d.add_argument("--num-processes", type=int, metavar="P", help="processes in the job")
+    d.add_argument("--process-id", type=int, metavar="I", help="this process, 0 <= I < P")
+    d.add_argument("--distributed", action="store_true",
+                   help="join a jax.distributed job, letting jax.distributed.initialize() "
+                        "detect what the three flags do not give")
+    d.add_argument("--wait-timeout", type=float, default=600.0, metavar="S",
+                   help="seconds to wait for the coordinator to come up, and (process 0) for "
+                        "a lost process to be restarted with --resume (default 600)")
+    s = sub.add_parser("merge", help="merge a finished (multi-process) Monte Carlo run in "
+                                     "--out into its report, running nothing")
+    s.add_argument("--out", default="runs/montecarlo",
+                   help="the run's folder (default runs/montecarlo)")
+    s.add_argument("--no-worst-traces", action="store_true",
+                   help="skip re-running the worst sample with full traces")
     s = sub.add_parser("tune", help="gradient tuning of the gains with optax")
     _common(s, "runs/tune")
     s.add_argument("--iterations", type=int, default=40)
@@ -76,16 +100,23 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _overrides(args) -> dict:
+def _gains_table(args) -> dict | None:
+    if not args.gains:
+        return None
+    from jaxrobust import scenario as S
+    g = S.load_toml(args.gains)
+    unknown = set(g) - {"gains"}
+    if unknown:
+        raise S.ConfigError(f"{args.gains}: a gains file holds only a [gains] table, "
+                            f"found {sorted(unknown)}")
+    return g.get("gains", {})
+
+
+def _overrides(args, gains: dict | None = None) -> dict:
     o: dict = {}
-    if args.gains:
-        from jaxrobust import scenario as S
-        g = S.load_toml(args.gains)
-        unknown = set(g) - {"gains"}
-        if unknown:
-            raise S.ConfigError(f"{args.gains}: a gains file holds only a [gains] table, "
-                                f"found {sorted(unknown)}")
-        o["gains"] = g.get("gains", {})
+    gains = _gains_table(args) if gains is None else gains
+    if gains is not None:
+        o["gains"] = gains
     sim = {}
     if args.duration is not None:
         sim["duration"] = args.duration
@@ -197,9 +228,53 @@ def _jl_measure(q, lo, hi):
     return np.prod(4 * (hi - q) * (q - lo) / (hi - lo) ** 2)
 
 
+MC_SETTINGS = ("robot", "duration", "dt", "float32", "samples", "uncertainty", "seed", "chunk",
+               "spec_p", "plant_set", "no_worst_traces")
+
+
 def cmd_montecarlo(args) -> int:
+    from jaxrobust import distributed, montecarlo
+    from jaxrobust import scenario as S
+    job = distributed.check_args(args.coordinator, args.num_processes, args.process_id,
+                                 args.distributed)
+    if not args.wait_timeout > 0:
+        raise S.ConfigError(f"--wait-timeout = {args.wait_timeout} is not allowed; expected > 0 s")
+    # What `jaxrobust merge` needs to rebuild the study, the files' contents included.
+    info = {"command": "montecarlo", "settings": {k: getattr(args, k) for k in MC_SETTINGS},
+            "config_file": args.config, "config": S.load_toml(args.config) if args.config
+            else None, "gains_file": args.gains, "gains": _gains_table(args)}
+    if job is not None:  # before anything starts a JAX backend
+        distributed.initialize(job, timeout_s=args.wait_timeout)
+    return montecarlo.main(args, _scenario(args), info=info)
+
+
+def cmd_merge(args) -> int:
+    import argparse
+    import copy
+    import json
+
+    import numpy as np
+
     from jaxrobust import montecarlo
-    return montecarlo.main(args, _scenario(args))
+    from jaxrobust import scenario as S
+    path = Path(args.out) / "command.json"
+    if not path.is_file():
+        raise S.ConfigError(f"{path} does not exist: `jaxrobust merge` merges a run made by "
+                            "`jaxrobust montecarlo` (or run that command again with --resume)")
+    info = json.loads(path.read_text())
+    st = info["settings"]
+    mc = argparse.Namespace(**st, out=args.out, merge_only=True, resume=True, no_progress=True,
+                            gains=None, config=None)
+    mc.no_worst_traces = bool(st.get("no_worst_traces")) or args.no_worst_traces
+    o = _overrides(mc, gains=info.get("gains"))
+    conf = copy.deepcopy(info.get("config") or {})
+    perturbation = conf.pop("perturbation", {})
+    for sec, vals in o.items():
+        conf.setdefault(sec, {}).update(vals)
+    scn = S.load(None, robot=st["robot"], overrides=conf,
+                 dtype=np.float32 if st["float32"] else np.float64)
+    scn.config["perturbation"] = perturbation  # as S.load does for a file's table
+    return montecarlo.main(mc, scn)
 
 
 def cmd_tune(args) -> int:
@@ -208,7 +283,7 @@ def cmd_tune(args) -> int:
 
 
 COMMANDS = {"simulate": cmd_simulate, "selfmotion": cmd_selfmotion,
-            "montecarlo": cmd_montecarlo, "tune": cmd_tune}
+            "montecarlo": cmd_montecarlo, "merge": cmd_merge, "tune": cmd_tune}
 
 
 # XLA:CPU's older loop emitters compile the closed loop 1.5-2x faster here and run it as
@@ -224,12 +299,16 @@ def main(argv=None) -> int:
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + FAST_XLA_FLAG).strip()
     import jax
     jax.config.update("jax_enable_x64", not getattr(args, "float32", False))
+    from jaxrobust.distributed import DistributedError
     from jaxrobust.scenario import ConfigError
     try:
         return COMMANDS[args.command](args)
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except DistributedError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130

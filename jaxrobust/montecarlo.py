@@ -7,12 +7,16 @@ Engine (:func:`run`):
 * ``jit(vmap(sample))`` over chunks of ``chunk`` indices, the chunk axis sharded
   over every local device (``jax.sharding``; on a CPU, start Python with
   ``XLA_FLAGS=--xla_force_host_platform_device_count=2`` for two devices);
-* multi-host: with ``jax.distributed.initialize()`` done by the caller, process
-  ``p`` of ``P`` takes chunks ``k`` with ``k % P == p`` and writes only those;
-  ``merge`` afterwards (``jaxrobust montecarlo --resume`` on one process);
-* every finished chunk is written to ``OUT/chunks/`` at once; ``resume=True``
-  skips chunks already there (the run's manifest must match), so an interrupted
-  run loses no finished sample; a diverged sample is a status bit, never an error.
+* several processes (``jaxrobust montecarlo --coordinator/--num-processes/
+  --process-id`` or ``--distributed``; :mod:`jaxrobust.distributed`): after
+  ``jax.distributed.initialize()`` process ``p`` of ``P`` takes chunks ``k`` with
+  ``k % P == p`` on its local devices and writes only those to the shared folder;
+  the settings must equal process 0's, and process 0 merges once every chunk is on
+  disk (or later ``jaxrobust merge`` / ``jaxrobust montecarlo --resume``);
+* every finished chunk is written to ``OUT/chunks/`` at once (a temporary file
+  renamed into place); ``resume=True`` skips the complete chunks already there (the
+  run's manifest must match), so an interrupted run loses no finished sample; a
+  diverged sample is a status bit, never an error.
 
 Reproducibility: sample ``i`` is a pure function of ``(seed, i)``. On a given
 number of devices its draws, plant, status and every metric are bit-identical
@@ -30,7 +34,11 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
+import signal
+import socket
 import time
+import uuid
 from dataclasses import replace
 from pathlib import Path
 
@@ -38,7 +46,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxrobust import dynamics, perturb, stats
+from jaxrobust import distributed, dynamics, perturb, stats
 from jaxrobust import rollout as ro
 from jaxrobust import scenario as S
 
@@ -194,11 +202,23 @@ class Progress:
 
 
 def run(scn: S.Scenario, spec: perturb.Spec, n_samples: int, seed: int, out, *,
-        chunk: int = 128, resume: bool = False, progress: bool = True, devices=None) -> dict:
+        chunk: int = 128, resume: bool = False, progress: bool = True, devices=None,
+        wait_timeout: float = 600.0, info: dict | None = None) -> dict:
     """Run (or resume) a Monte Carlo study into folder ``out``.
 
     Returns ``(data, timing, cfg)``: the merged per-sample arrays, compile/run
-    times, and the rollout configuration used."""
+    times, and the rollout configuration used.
+
+    In a ``jax.distributed`` job of ``P > 1`` processes (:mod:`jaxrobust.distributed`)
+    every process calls ``run`` with the same settings and the same shared ``out``:
+    the settings are checked against process 0's first (a difference is a
+    ``ConfigError`` on both), process ``p`` computes chunks ``k % P == p`` on its
+    local devices, skipping those already complete on disk, and process 0 waits for
+    every chunk (``wait_timeout`` s for a process seen gone) and returns the merged
+    data, the job's timing and ``cfg``; the other processes return ``data = None``.
+    ``info`` (process 0): written to ``out/command.json`` once the folder is claimed.
+    """
+    t_start = time.perf_counter()
     if n_samples < 1:
         raise S.ConfigError(f"samples = {n_samples} is not allowed; expected an integer >= 1")
     if chunk < 1:
@@ -214,64 +234,259 @@ def run(scn: S.Scenario, spec: perturb.Spec, n_samples: int, seed: int, out, *,
     chunk = max(nd, (chunk // nd) * nd)  # divisible by the device count
     cfg = mc_rollout_config(scn)
     manifest = _manifest(scn, spec, n_samples, seed, chunk, cfg)
-    man_path = out / "manifest.json"
-    if man_path.exists():
-        old = json.loads(man_path.read_text())
-        if not resume:
-            raise S.ConfigError(f"{out} already holds a Monte Carlo run; pass --resume to "
-                                "continue it or choose another --out")
-        if old != json.loads(json.dumps(manifest)):
-            raise S.ConfigError(f"--resume: the run in {out} was made with other settings "
-                                "(samples, seed, chunk, scenario or perturbation differ)")
-    out.mkdir(parents=True, exist_ok=True)
-    chunks_dir.mkdir(exist_ok=True)
-    man_path.write_text(json.dumps(manifest, indent=2))
+    pid, pcount = jax.process_index(), jax.process_count()
+    multi = pcount > 1
+    ns = f"jaxrobust/montecarlo/{_RUNS[0]}"  # this call's messages in the job's key-value store
+    _RUNS[0] += 1
+    if multi:
+        distributed.agree(ns, manifest, pid, pcount, wait_timeout)
+    if pid == 0:
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+            _claim_manifest(out, manifest, resume)
+            chunks_dir.mkdir(exist_ok=True)
+        except (S.ConfigError, OSError) as e:
+            if multi:
+                distributed.refuse(ns, str(e), pcount)
+            raise
+        if info is not None:
+            _write_atomic(out / "command.json", json.dumps(info, indent=2, default=str))
+        if multi:
+            token = uuid.uuid4().hex
+            _write_atomic(out / JOB_FILE, json.dumps({"token": token, "processes": pcount}))
+            distributed.go_ahead(ns, token=token)
+    else:
+        distributed.wait_go_ahead(ns, pid, out / JOB_FILE, wait_timeout)
 
     n_chunks = -(-n_samples // chunk)
-    pid, pcount = jax.process_index(), jax.process_count()
     mine = [k for k in range(n_chunks) if k % pcount == pid]
-    done = {k for k in mine if (chunks_dir / f"chunk_{k:05d}.npz").exists()}
+    _remove_stale_tmp(chunks_dir, set(mine))
+    done = {k for k in mine if _chunk_ok(chunks_dir, k, chunk, n_samples)}
     todo = [k for k in mine if k not in done]
+    who = f"process {pid} of {pcount}: " if multi else ""
+    if progress and done:
+        print(f"{who}{len(done)} of {len(mine)} chunks already complete in {chunks_dir}: "
+              "skipped", flush=True)
     timing = {"compile_s": 0.0, "run_s": 0.0, "samples_run": 0}
     arrays = scenario_arrays(scn)
     if todo:
         if progress:
-            print(f"compiling the batched rollout ({chunk} samples per chunk) ...", flush=True)
+            print(f"{who}compiling the batched rollout ({chunk} samples per chunk) ...",
+                  flush=True)
         t0 = time.perf_counter()
         compiled, sharding = _compiled(scn, spec, seed, chunk, devices, arrays)
         timing["compile_s"] = time.perf_counter() - t0
     bar = Progress(sum(min(chunk, n_samples - k * chunk) for k in mine),
                    sum(min(chunk, n_samples - k * chunk) for k in done), progress)
-    if todo:
-        for k in todo:
-            idx = np.arange(k * chunk, (k + 1) * chunk, dtype=np.int32)
-            valid = idx < n_samples
-            idx = np.where(valid, idx, n_samples - 1)  # pad the last chunk (results dropped)
-            x = jax.device_put(idx, sharding)
-            t0 = time.perf_counter()
-            res = jax.block_until_ready(compiled(x, arrays))
-            timing["run_s"] += time.perf_counter() - t0
-            part = {key: np.asarray(val)[valid] for key, val in res.items()}
-            part["m1"], part["m2"] = _eigen_bounds(part.pop("mass_matrices"))
-            part["index"] = idx[valid]
-            tmp = chunks_dir / f"chunk_{k:05d}.tmp.npz"
-            np.savez(tmp, **part)
-            tmp.replace(chunks_dir / f"chunk_{k:05d}.npz")  # atomic: no half-written chunk
-            timing["samples_run"] += int(valid.sum())
-            bar.update(int(valid.sum()))
+    for n_written, k in enumerate(todo, 1):
+        idx = np.arange(k * chunk, (k + 1) * chunk, dtype=np.int32)
+        valid = idx < n_samples
+        idx = np.where(valid, idx, n_samples - 1)  # pad the last chunk (results dropped)
+        x = jax.device_put(idx, sharding)
+        t0 = time.perf_counter()
+        res = jax.block_until_ready(compiled(x, arrays))
+        timing["run_s"] += time.perf_counter() - t0
+        part = {key: np.asarray(val)[valid] for key, val in res.items()}
+        part["m1"], part["m2"] = _eigen_bounds(part.pop("mass_matrices"))
+        part["index"] = idx[valid]
+        _write_chunk(chunks_dir, k, part)
+        timing["samples_run"] += int(valid.sum())
+        bar.update(int(valid.sum()))
+        _fault_point(n_written)
     bar.close()
     timing["steps_per_sample"] = cfg.n_steps
     if timing["run_s"] > 0:
         timing["sample_steps_per_s"] = timing["samples_run"] * cfg.n_steps / timing["run_s"]
+    if multi:
+        _record_timing(out, pid, dict(timing, chunks_run=todo, chunks_skipped=len(done),
+                                      host=socket.gethostname(), devices=nd))
+        if pid != 0:
+            distributed.finished(ns, pid)
+            return None, timing, cfg
+        _wait_for_chunks(chunks_dir, n_chunks, chunk, n_samples, pcount, wait_timeout,
+                         progress)
+        distributed.wait_finished(ns, pcount)
+        timing = job_timing(out, cfg, wall_s=time.perf_counter() - t_start)
     return merge(out, n_samples, chunk), timing, cfg
 
 
+_RUNS = [0]  # run() calls in this process (the same sequence in every process of a job)
+JOB_FILE = "job.json"  # process 0's token for this job: the processes share the folder
+FAULT_ENV = "JAXROBUST_FAULT_KILL_AFTER_CHUNKS"
+
+
+def _fault_point(n_written: int) -> None:
+    """Fault injection (tests): with ``JAXROBUST_FAULT_KILL_AFTER_CHUNKS=n`` in its
+    environment a process SIGKILLs itself once it has written ``n`` chunks."""
+    n = os.environ.get(FAULT_ENV)
+    if n is not None and n_written >= int(n):
+        os.kill(os.getpid(), signal.SIGKILL)
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.{socket.gethostname()}-{os.getpid()}.tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+
+
+def _claim_manifest(out: Path, manifest: dict, resume: bool) -> None:
+    """Write ``out/manifest.json`` if the folder holds no run (created exclusively: of
+    two runs racing for one folder only one gets it), else check it: a run there
+    without ``resume``, or one with other settings, is a ``ConfigError``."""
+    path = out / "manifest.json"
+    text = json.dumps(manifest, indent=2)
+    if not path.exists():
+        tmp = out / f".manifest.{socket.gethostname()}-{os.getpid()}.tmp"
+        tmp.write_text(text)
+        try:
+            os.link(tmp, path)  # atomic create-if-absent, complete when it appears
+            return
+        except FileExistsError:
+            pass
+        except OSError:  # a filesystem without hard links
+            try:
+                with open(path, "x") as f:
+                    f.write(text)
+                return
+            except FileExistsError:
+                pass
+        finally:
+            tmp.unlink(missing_ok=True)
+    old = json.loads(path.read_text())
+    if not resume:
+        raise S.ConfigError(f"{out} already holds a Monte Carlo run; pass --resume to "
+                            "continue it or choose another --out")
+    diff = distributed.differences(old, json.loads(text))
+    if diff:
+        raise S.ConfigError(f"--resume: the run in {out} was made with other settings "
+                            f"({'; '.join(diff)}; there vs now)")
+
+
+def _chunk_path(chunks_dir, k: int) -> Path:
+    return Path(chunks_dir) / f"chunk_{k:05d}.npz"
+
+
+def _read_chunk(chunks_dir, k: int, chunk: int, n_samples: int, index_only: bool = False):
+    """Chunk ``k``'s arrays, or ``None`` unless its file is complete and holds exactly
+    that chunk's samples. Chunk files appear by an atomic rename of a finished file;
+    one half written anyway (a filesystem without atomic rename, a truncated copy)
+    has no zip directory and is never read as a result."""
+    try:
+        with np.load(_chunk_path(chunks_dir, k), allow_pickle=False) as z:
+            data = {"index": z["index"]} if index_only else {key: z[key] for key in z.files}
+    except Exception:  # missing, truncated, not an .npz, no index
+        return None
+    want = np.arange(k * chunk, min((k + 1) * chunk, n_samples))
+    idx = data["index"]
+    return data if idx.shape == want.shape and np.array_equal(idx, want) else None
+
+
+def _chunk_ok(chunks_dir, k, chunk, n_samples) -> bool:
+    return _read_chunk(chunks_dir, k, chunk, n_samples, index_only=True) is not None
+
+
+def _write_chunk(chunks_dir, k: int, part: dict) -> None:
+    """Write chunk ``k`` to a temporary name, flush it to disk, rename it into place."""
+    tmp = Path(chunks_dir) / f".chunk_{k:05d}.{socket.gethostname()}-{os.getpid()}.tmp"
+    with open(tmp, "wb") as f:
+        np.savez(f, **part)
+        f.flush()
+        os.fsync(f.fileno())
+    tmp.replace(_chunk_path(chunks_dir, k))  # atomic: no half-written chunk
+
+
+def _remove_stale_tmp(chunks_dir: Path, mine: set) -> None:
+    """Temporary files of this process's chunks left by a killed run (never results)."""
+    for f in chunks_dir.glob(".chunk_*.tmp"):
+        try:
+            if int(f.name[7:12]) in mine:
+                f.unlink(missing_ok=True)
+        except ValueError:
+            pass
+
+
+def _record_timing(out: Path, pid: int, rec: dict) -> None:
+    """Append this run's timing to ``out/timing/process_PPPPP.json`` (one entry per
+    start of the process: a restarted process adds one)."""
+    path = out / "timing" / f"process_{pid:05d}.json"
+    path.parent.mkdir(exist_ok=True)
+    recs = json.loads(path.read_text()) if path.exists() else []
+    _write_atomic(path, json.dumps(recs + [rec], indent=1))
+
+
+def job_timing(out, cfg, wall_s: float | None = None) -> dict:
+    """The job's timing from ``out/timing/``: compile and run time of the slowest
+    process (they run side by side), samples run by all, one entry per process."""
+    per = []
+    for f in sorted((Path(out) / "timing").glob("process_*.json")):
+        recs = json.loads(f.read_text())
+        per.append({"process": int(f.stem.split("_")[1]), "starts": len(recs),
+                    **{k: sum(r[k] for r in recs) for k in ("compile_s", "run_s",
+                                                            "samples_run")}})
+    t = {"processes": len(per),
+         "compile_s": max((p["compile_s"] for p in per), default=0.0),
+         "run_s": max((p["run_s"] for p in per), default=0.0),
+         "samples_run": sum(p["samples_run"] for p in per),
+         "steps_per_sample": cfg.n_steps, "per_process": per}
+    if t["run_s"] > 0:
+        t["sample_steps_per_s"] = t["samples_run"] * cfg.n_steps / t["run_s"]
+    if wall_s is not None:
+        t["wall_s"] = wall_s
+    return t
+
+
+def _wait_for_chunks(chunks_dir, n_chunks, chunk, n_samples, pcount, timeout_s, progress,
+                     poll_s: float = 0.5) -> None:
+    """Process 0: wait until every chunk file is complete. A process seen gone (by the
+    coordination service) for ``timeout_s`` while chunks of its are missing ends the
+    wait with a ``DistributedError``; restarted with ``--resume`` in time, it rejoins."""
+    missing = set(range(n_chunks))
+    gone_since: dict = {}
+    said = False
+    while True:
+        alive = distributed.live(pcount)  # before the scan: a process that wrote its last
+        for k in sorted(missing):         # chunk and left is not taken for a lost one
+            if _chunk_ok(chunks_dir, k, chunk, n_samples):
+                missing.discard(k)
+        if not missing:
+            return
+        owners = {q: sorted(k for k in missing if k % pcount == q)
+                  for q in sorted({k % pcount for k in missing})}
+        if progress and not said:
+            print(f"process 0: waiting for {len(missing)} chunk(s) of process(es) "
+                  f"{', '.join(map(str, owners))} ...", flush=True)
+            said = True
+        now = time.monotonic()
+        for q, ks in owners.items():
+            if alive is None or q in alive:
+                if gone_since.pop(q, None) is not None:
+                    print(f"process 0: process {q} is back", flush=True)
+            elif q not in gone_since:
+                gone_since[q] = now
+                print(f"process 0: process {q} is gone with chunk(s) {_ranges(ks)} missing; "
+                      f"restart it with the same command and --resume (waiting {timeout_s:g} s "
+                      "for it)", flush=True)
+            elif now - gone_since[q] > timeout_s:
+                raise distributed.DistributedError(
+                    f"process {q} has been gone for {timeout_s:g} s and its chunk(s) "
+                    f"{_ranges(ks)} of {n_chunks} are missing in {chunks_dir}; finish the run "
+                    "with `jaxrobust montecarlo --resume` (same settings, any number of "
+                    "processes): the chunks on disk are kept")
+        time.sleep(poll_s)
+
+
+def _ranges(ks) -> str:
+    ks = sorted(ks)
+    return ", ".join(map(str, ks[:8])) + (f" ... ({len(ks)} in all)" if len(ks) > 8 else "")
+
+
 def merge(out, n_samples: int, chunk: int) -> dict:
-    """Concatenate every chunk file of ``out`` (sorted by sample index)."""
+    """Concatenate the complete chunk files of ``out`` in sample order (a missing or
+    unreadable chunk is left out and the result marked ``incomplete``)."""
     chunks_dir = Path(out) / "chunks"
-    files = sorted(chunks_dir.glob("chunk_*.npz"))
-    files = [f for f in files if not f.name.endswith(".tmp.npz")]
-    parts = [dict(np.load(f, allow_pickle=False)) for f in files]
+    n_chunks = -(-n_samples // chunk)
+    parts = [p for k in range(n_chunks)
+             if (p := _read_chunk(chunks_dir, k, chunk, n_samples)) is not None]
     if not parts:
         return {}
     merged = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
@@ -281,6 +496,31 @@ def merge(out, n_samples: int, chunk: int) -> dict:
     if have != n_samples:
         merged["incomplete"] = np.asarray(True)
     return merged
+
+
+def collect(scn: S.Scenario, spec: perturb.Spec, n_samples: int, seed: int, out) -> tuple:
+    """``(data, timing, cfg)`` of a finished run in ``out`` without running anything (the
+    ``jaxrobust merge`` command): its manifest must match these settings and every
+    chunk must be complete, else a ``ConfigError`` says what differs or is missing."""
+    out = Path(out)
+    path = out / "manifest.json"
+    if not path.is_file():
+        raise S.ConfigError(f"{out} holds no Monte Carlo run (no manifest.json)")
+    old = json.loads(path.read_text())
+    cfg = mc_rollout_config(scn)
+    chunk = int(old.get("chunk", 0)) or 1
+    diff = distributed.differences(old, json.loads(json.dumps(
+        _manifest(scn, spec, n_samples, seed, chunk, cfg))))
+    if diff:
+        raise S.ConfigError(f"the run in {out} was made with other settings "
+                            f"({'; '.join(diff)}; there vs now)")
+    n_chunks = -(-n_samples // chunk)
+    missing = [k for k in range(n_chunks) if not _chunk_ok(out / "chunks", k, chunk, n_samples)]
+    if missing:
+        raise S.ConfigError(f"the run in {out} is not finished: {len(missing)} of {n_chunks} "
+                            f"chunks missing ({_ranges(missing)}); complete it with "
+                            "`jaxrobust montecarlo --resume` and the same settings")
+    return merge(out, n_samples, chunk), job_timing(out, cfg), cfg
 
 
 def analyse(scn: S.Scenario, data: dict, cfg: ro.RolloutConfig, spec_p: float = 1e-3) -> dict:
@@ -594,26 +834,42 @@ def command_spec(scn: S.Scenario, uncertainty: float, plant_set: str | None = No
     return spec
 
 
-def main(args, scn: S.Scenario) -> int:
-    """The ``jaxrobust montecarlo`` command."""
+def main(args, scn: S.Scenario, info: dict | None = None) -> int:
+    """The ``jaxrobust montecarlo`` command (and ``jaxrobust merge``: ``args.merge_only``).
+
+    ``info``: the command's settings, saved as ``OUT/command.json`` for ``merge``."""
+    wait = getattr(args, "wait_timeout", 600.0)
     for name, val, ok, allowed in (
         ("--samples", args.samples, args.samples >= 1, "an integer >= 1"),
         ("--chunk", args.chunk, args.chunk >= 1, "an integer >= 1"),
         ("--uncertainty", args.uncertainty, 0 <= args.uncertainty < 1, "0 <= u < 1"),
         ("--seed", args.seed, args.seed >= 0, "an integer >= 0"),
         ("--spec-p", args.spec_p, args.spec_p > 0, "> 0 m"),
+        ("--wait-timeout", wait, wait > 0, "> 0 s"),
     ):
         if not ok or (isinstance(val, float) and not np.isfinite(val)):
             raise S.ConfigError(f"{name} = {val} is not allowed; expected {allowed}")
     spec = command_spec(scn, args.uncertainty, getattr(args, "plant_set", None))
     out = Path(args.out)
-    print(f"Monte Carlo: {args.samples} samples of {scn.model.name} ({scn.controller.task} task), "
-          f"plant set {spec.plant_set}, uncertainty {args.uncertainty:.0%}, seed {args.seed}, "
-          f"{len(jax.local_devices())} device(s) -> {out}", flush=True)
-    data, timing, cfg = run(scn, spec, args.samples, args.seed, out, chunk=args.chunk,
-                            resume=args.resume, progress=not args.no_progress)
+    pid, pcount = jax.process_index(), jax.process_count()
+    job = f"process {pid} of {pcount}, " if pcount > 1 else ""
+    if getattr(args, "merge_only", False):
+        print(f"merging the Monte Carlo run in {out}", flush=True)
+        data, timing, cfg = collect(scn, spec, args.samples, args.seed, out)
+    else:
+        print(f"Monte Carlo: {args.samples} samples of {scn.model.name} ({scn.controller.task} "
+              f"task), plant set {spec.plant_set}, uncertainty {args.uncertainty:.0%}, seed "
+              f"{args.seed}, {job}{len(jax.local_devices())} device(s) -> {out}", flush=True)
+        data, timing, cfg = run(scn, spec, args.samples, args.seed, out, chunk=args.chunk,
+                                resume=args.resume, progress=not args.no_progress,
+                                wait_timeout=wait, info=info)
+    if data is None:
+        print(f"process {pid} of {pcount}: {timing['samples_run']} samples written to "
+              f"{out / 'chunks'}; process 0 merges the run", flush=True)
+        return 0
     summary, per = analyse(scn, data, cfg, spec_p=args.spec_p)
-    write_report(out, scn, spec, data, summary, per, cfg, timing, args.seed)
+    write_report(out, scn, spec, data, summary, per, cfg, timing, args.seed,
+                 worst_traces=not getattr(args, "no_worst_traces", False))
     u = summary["uub"]
     print(f"diverged {summary['diverged']}/{summary['samples']}; median sup||z|| after T_s "
           f"{summary['quantiles']['z_sup']['p50']:.3g} vs Theorem 1 bound "

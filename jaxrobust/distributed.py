@@ -1,0 +1,210 @@
+"""Multi-process Monte Carlo on JAX's own distributed runtime (``jax.distributed``).
+
+One ``jaxrobust montecarlo`` process per host (or per device group) joins a
+``jax.distributed`` job; :func:`jaxrobust.montecarlo.run` then stripes the chunks
+over the processes (chunk ``k`` belongs to process ``k % P``), each process runs
+its chunks on its own local devices and writes them to the shared output folder,
+and process 0 merges once every chunk file is there. No collective runs across
+processes: the runtime's coordination service carries only a few small messages
+(its key-value store): every process's settings, checked against process 0's
+before anything compiles, and process 0's go-ahead once it has checked the folder.
+
+Faults. The job runs with ``jax_enable_recoverability``: a process that dies
+(SIGKILL, a lost node) does not take the others down, and the same process
+restarted with ``--resume`` rejoins the job, skips the chunks it had finished and
+computes the rest; process 0 waits for it (``--wait-timeout`` seconds once it is
+seen gone) before it gives up. Process 0 hosts the coordination service: if it
+dies the job ends, and every process is restarted with ``--resume`` (or one
+process finishes the run alone with ``jaxrobust montecarlo --resume``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+
+from jaxrobust.scenario import ConfigError
+
+
+class DistributedError(RuntimeError):
+    """A multi-process job could not go on (a process lost for too long, a folder that
+    the processes do not share, a coordinator out of reach); the CLI exits 1."""
+
+
+def check_args(coordinator, num_processes, process_id, auto: bool = False):
+    """Validate the command's ``--coordinator / --num-processes / --process-id /
+    --distributed``; returns ``None`` (one process, no runtime) or the keyword
+    arguments of :func:`jax.distributed.initialize`. Starts nothing.
+
+    The three flags go together; ``--distributed`` lets ``jax.distributed.initialize``
+    fill what is not given (``JAX_COORDINATOR_ADDRESS``; SLURM, Open MPI and the
+    other clusters that JAX detects)."""
+    given = {"--coordinator": coordinator, "--num-processes": num_processes,
+             "--process-id": process_id}
+    if not auto and all(v is None for v in given.values()):
+        return None
+    if coordinator is not None:
+        host, sep, port = coordinator.rpartition(":")
+        if not sep or not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+            raise ConfigError(f"--coordinator = {coordinator!r} is not allowed; expected "
+                              "HOST:PORT with a port in 1..65535 (e.g. 127.0.0.1:12345)")
+    if num_processes is not None and num_processes < 1:
+        raise ConfigError(f"--num-processes = {num_processes} is not allowed; expected an "
+                          "integer >= 1")
+    if process_id is not None and process_id < 0:
+        raise ConfigError(f"--process-id = {process_id} is not allowed; expected an integer "
+                          ">= 0")
+    if num_processes is not None and process_id is not None and process_id >= num_processes:
+        raise ConfigError(f"--process-id = {process_id} is not allowed with --num-processes = "
+                          f"{num_processes}; expected 0 <= id < {num_processes}")
+    missing = [k for k, v in given.items() if v is None]
+    if missing and not auto:
+        raise ConfigError(f"{', '.join(missing)} not given: --coordinator, --num-processes and "
+                          "--process-id go together (or pass --distributed to let JAX read the "
+                          "job from its environment, e.g. under SLURM)")
+    return dict(coordinator_address=coordinator, num_processes=num_processes,
+                process_id=process_id)
+
+
+def initialize(kwargs: dict, timeout_s: float = 300.0, heartbeat_s: int = 100) -> None:
+    """Join the job: :func:`jax.distributed.initialize` with recoverability on, before
+    anything starts a JAX backend. Bad settings are a ``ConfigError``; a coordinator
+    out of reach within ``timeout_s`` is a :class:`DistributedError`."""
+    import jax
+    if jax.distributed.is_initialized():
+        return
+    jax.config.update("jax_enable_recoverability", True)
+    try:
+        jax.distributed.initialize(**kwargs, initialization_timeout=max(1, int(timeout_s)),
+                                   heartbeat_timeout_seconds=heartbeat_s)
+    except (ValueError, TypeError) as e:
+        found = "; ".join(f"{k}={v}" for k, v in kwargs.items() if v is not None) or "none"
+        raise ConfigError(f"cannot join a jax.distributed job (given: {found}): {e}. Give "
+                          "--coordinator, --num-processes and --process-id, or run where JAX "
+                          "detects the job (SLURM: srun)") from None
+    except RuntimeError as e:  # jax's own errors (JaxRuntimeError) derive from it
+        raise DistributedError(f"cannot join the jax.distributed job at "
+                               f"{kwargs.get('coordinator_address') or 'the detected coordinator'}"
+                               f" within {timeout_s:g} s: {str(e).splitlines()[0]}") from None
+
+
+def client():
+    """The runtime's client (key-value store, live processes), or ``None``."""
+    try:
+        from jax._src.distributed import global_state
+    except ImportError:  # pragma: no cover
+        return None
+    return global_state.client
+
+
+def publish(key: str, value) -> None:
+    client().key_value_set(key, json.dumps(value, sort_keys=True), allow_overwrite=True)
+
+
+def fetch(key: str, timeout_s: float, what: str):
+    """Process-to-process message ``key`` (waiting up to ``timeout_s``)."""
+    try:
+        return json.loads(client().blocking_key_value_get(key, max(1, int(timeout_s * 1000))))
+    except RuntimeError as e:
+        raise DistributedError(f"no {what} within {timeout_s:g} s "
+                               f"({str(e).splitlines()[0]})") from None
+
+
+def live(count: int) -> set | None:
+    """The process ids that the coordination service sees alive now (``None``: it
+    cannot say)."""
+    try:
+        return set(client().get_live_nodes(list(range(count))))
+    except (RuntimeError, AttributeError):
+        return None
+
+
+def differences(a: dict, b: dict, prefix: str = "") -> list[str]:
+    """``['seed: 11 vs 12', 'rollout.dt: ...']``, the settings in which two manifests differ."""
+    out = []
+    for k in sorted(set(a) | set(b)):
+        x, y = a.get(k), b.get(k)
+        if isinstance(x, dict) and isinstance(y, dict):
+            out += differences(x, y, f"{prefix}{k}.")
+        elif x != y:
+            out.append(f"{prefix}{k}: {json.dumps(x)} vs {json.dumps(y)}")
+    return out
+
+
+def agree(ns: str, manifest: dict, pid: int, count: int, timeout_s: float) -> None:
+    """Every process publishes its manifest; each one compares it with process 0's,
+    and process 0 with everyone's. Settings that differ are a ``ConfigError`` on both
+    sides, naming the fields."""
+    publish(f"{ns}/manifest/{pid}", manifest)
+    mine = json.loads(json.dumps(manifest))
+    peers = range(1, count) if pid == 0 else [0]
+    for q in peers:
+        other = fetch(f"{ns}/manifest/{q}", timeout_s, f"settings from process {q}")
+        diff = differences(other, mine) if pid == 0 else differences(mine, other)
+        if diff:
+            msg = (f"process {max(pid, q)} was given other settings than process 0 for the same "
+                   f"output folder ({'; '.join(diff)}; process {max(pid, q)} vs 0): every "
+                   "process of a job runs the same study")
+            if pid == 0:
+                refuse(ns, msg, count)
+            else:
+                publish(f"{ns}/ack/{pid}", "refused")
+            raise ConfigError(msg)
+
+
+def refuse(ns: str, error: str, count: int, timeout_s: float = 30.0) -> None:
+    """Process 0: tell every process that the run is refused, and wait (a little) until
+    each has read it: process 0 hosts the service, which ends when it exits."""
+    publish(f"{ns}/ready", {"error": error})
+    t_end = time.monotonic() + timeout_s
+    for q in range(1, count):
+        try:
+            fetch(f"{ns}/ack/{q}", max(0.001, t_end - time.monotonic()), "")
+        except DistributedError:
+            pass
+
+
+def go_ahead(ns: str, token: str) -> None:
+    """Process 0: the folder is checked and ready; ``token`` is in its job file."""
+    publish(f"{ns}/ready", {"token": token})
+
+
+def wait_go_ahead(ns: str, pid: int, job_file, timeout_s: float) -> None:
+    """Processes ``> 0``: wait for process 0's go-ahead, and for its job file to show the
+    same token in this process's view of the folder (a folder the processes do not
+    share is refused)."""
+    msg = fetch(f"{ns}/ready", timeout_s, "go-ahead from process 0")
+    publish(f"{ns}/ack/{pid}", "seen")
+    if "error" in msg:
+        raise ConfigError(f"process 0 refused the run: {msg['error']}")
+    t0 = time.monotonic()
+    while True:
+        try:
+            if json.loads(open(job_file).read()).get("token") == msg["token"]:
+                return
+        except (OSError, ValueError):
+            pass
+        if time.monotonic() - t0 > min(timeout_s, 60.0):
+            raise DistributedError(
+                f"this process does not see process 0's run in {os.path.dirname(job_file)} "
+                f"({os.path.basename(job_file)} missing or from another job): --out must be a "
+                "folder that every process shares")
+        time.sleep(0.5)
+
+
+def finished(ns: str, pid: int) -> None:
+    """Processes ``> 0``: this process's chunks are all written."""
+    publish(f"{ns}/done/{pid}", "done")
+
+
+def wait_finished(ns: str, count: int, timeout_s: float = 30.0) -> None:
+    """Process 0, every chunk on disk: let the other processes sign off before it (and
+    the coordination service with it) exits. A process that died after its last
+    chunk is not waited for past ``timeout_s``."""
+    t_end = time.monotonic() + timeout_s
+    for q in range(1, count):
+        try:
+            fetch(f"{ns}/done/{q}", max(0.001, t_end - time.monotonic()), "")
+        except DistributedError:
+            pass
