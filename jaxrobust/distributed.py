@@ -37,13 +37,14 @@ def check_args(coordinator, num_processes, process_id, auto: bool = False):
     --distributed``; returns ``None`` (one process, no runtime) or the keyword
     arguments of :func:`jax.distributed.initialize`. Starts nothing.
 
-    The three flags go together; ``--distributed`` lets ``jax.distributed.initialize``
-    fill what is not given (``JAX_COORDINATOR_ADDRESS``; SLURM, Open MPI and the
-    other clusters that JAX detects)."""
+    The three flags go together (``JAX_COORDINATOR_ADDRESS`` may stand for
+    ``--coordinator``); ``--distributed`` lets ``jax.distributed.initialize`` fill
+    what is not given (SLURM, Open MPI and the other clusters that JAX detects)."""
+    if not auto and coordinator is None and num_processes is None and process_id is None:
+        return None
+    coordinator = coordinator or os.environ.get("JAX_COORDINATOR_ADDRESS") or None
     given = {"--coordinator": coordinator, "--num-processes": num_processes,
              "--process-id": process_id}
-    if not auto and all(v is None for v in given.values()):
-        return None
     if coordinator is not None:
         host, sep, port = coordinator.rpartition(":")
         if not sep or not host or not port.isdigit() or not 1 <= int(port) <= 65535:
