@@ -103,13 +103,23 @@ def publish(key: str, value) -> None:
     client().key_value_set(key, json.dumps(value, sort_keys=True), allow_overwrite=True)
 
 
-def fetch(key: str, timeout_s: float, what: str):
-    """Process-to-process message ``key`` (waiting up to ``timeout_s``)."""
-    try:
-        return json.loads(client().blocking_key_value_get(key, max(1, int(timeout_s * 1000))))
-    except RuntimeError as e:
-        raise DistributedError(f"no {what} within {timeout_s:g} s "
-                               f"({str(e).splitlines()[0]})") from None
+def fetch(key: str, timeout_s: float, what: str, sender: int | None = None, count: int = 0):
+    """Process-to-process message ``key`` (waiting up to ``timeout_s``; if ``sender`` of
+    ``count`` processes leaves the job before it sends it, at once)."""
+    t_end = time.monotonic() + timeout_s
+    while True:
+        left = t_end - time.monotonic()
+        step = left if sender is None else min(left, 1.0)
+        try:
+            return json.loads(client().blocking_key_value_get(key, max(1, int(step * 1000))))
+        except RuntimeError as e:
+            if time.monotonic() >= t_end:
+                raise DistributedError(f"no {what} within {timeout_s:g} s "
+                                       f"({str(e).splitlines()[0]})") from None
+        alive = live(count) if sender is not None else None
+        if alive is not None and sender not in alive:
+            raise DistributedError(f"process {sender} left the job before sending its {what} "
+                                   "(see its output)")
 
 
 def live(count: int) -> set | None:
@@ -141,7 +151,7 @@ def agree(ns: str, manifest: dict, pid: int, count: int, timeout_s: float) -> No
     mine = json.loads(json.dumps(manifest))
     peers = range(1, count) if pid == 0 else [0]
     for q in peers:
-        other = fetch(f"{ns}/manifest/{q}", timeout_s, f"settings from process {q}")
+        other = fetch(f"{ns}/manifest/{q}", timeout_s, "settings", sender=q, count=count)
         diff = differences(other, mine) if pid == 0 else differences(mine, other)
         if diff:
             msg = (f"process {max(pid, q)} was given other settings than process 0 for the same "
@@ -161,7 +171,7 @@ def refuse(ns: str, error: str, count: int, timeout_s: float = 30.0) -> None:
     t_end = time.monotonic() + timeout_s
     for q in range(1, count):
         try:
-            fetch(f"{ns}/ack/{q}", max(0.001, t_end - time.monotonic()), "")
+            fetch(f"{ns}/ack/{q}", max(0.001, t_end - time.monotonic()), "", q, count)
         except DistributedError:
             pass
 
@@ -175,7 +185,7 @@ def wait_go_ahead(ns: str, pid: int, job_file, timeout_s: float) -> None:
     """Processes ``> 0``: wait for process 0's go-ahead, and for its job file to show the
     same token in this process's view of the folder (a folder the processes do not
     share is refused)."""
-    msg = fetch(f"{ns}/ready", timeout_s, "go-ahead from process 0")
+    msg = fetch(f"{ns}/ready", timeout_s, "go-ahead (process 0)")
     publish(f"{ns}/ack/{pid}", "seen")
     if "error" in msg:
         raise ConfigError(f"process 0 refused the run: {msg['error']}")
@@ -206,6 +216,6 @@ def wait_finished(ns: str, count: int, timeout_s: float = 30.0) -> None:
     t_end = time.monotonic() + timeout_s
     for q in range(1, count):
         try:
-            fetch(f"{ns}/done/{q}", max(0.001, t_end - time.monotonic()), "")
+            fetch(f"{ns}/done/{q}", max(0.001, t_end - time.monotonic()), "", q, count)
         except DistributedError:
             pass

@@ -470,8 +470,8 @@ def _wait_for_chunks(chunks_dir, n_chunks, chunk, n_samples, pcount, timeout_s, 
                 raise distributed.DistributedError(
                     f"process {q} has been gone for {timeout_s:g} s and its chunk(s) "
                     f"{_ranges(ks)} of {n_chunks} are missing in {chunks_dir}; finish the run "
-                    "with `jaxrobust montecarlo --resume` (same settings, any number of "
-                    "processes): the chunks on disk are kept")
+                    "with `jaxrobust montecarlo --resume` (same settings, on one process or "
+                    "several): the chunks on disk are kept")
         time.sleep(poll_s)
 
 
