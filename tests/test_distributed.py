@@ -2,9 +2,12 @@
 one-process run of the same seed, a process SIGKILLed mid-run and restarted with --resume,
 half-written chunk files, mismatched settings, and the command's flag checks.
 
-Each process compiles the rollout once (JAX writes its persistent compilation cache from
-process 0 only, so process 1 always compiles); the study is tiny (8 samples of 50 steps,
-chunks of 2: process 0 owns chunks 0 and 2, process 1 chunks 1 and 3)."""
+The processes are ``jaxrobust montecarlo`` itself (``cli.main``). The study is tiny (8
+samples of 50 steps, chunks of 2: process 0 owns chunks 0 and 2, process 1 chunks 1 and 3);
+what costs is compiling the rollout, so the processes share the session's persistent
+compilation cache, and process 1 writes to it too (JAX writes it from process 0 only; a
+test-only patch of its cache writer, see ``BOOT``): then the rollout compiles twice in
+this file, once per process index."""
 
 import json
 import os
@@ -27,6 +30,25 @@ STUDY = ["--duration", "0.05", "--dt", "0.001", "--samples", "8", "--chunk", "2"
 # one-process reference is one of them, so every run compares like with like.
 FAST_XLA = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
 TIMEOUT = 300  # s, for one job (bounded: a hung process fails the test, it is killed)
+BOOT = """
+import sys
+try:  # test-only: let process 1 write the persistent compilation cache as well
+    from jax._src import compiler, distributed
+    _write = compiler._cache_write
+
+    def _cache_write(*a, **k):
+        pid, distributed.global_state.process_id = distributed.global_state.process_id, 0
+        try:
+            return _write(*a, **k)
+        finally:
+            distributed.global_state.process_id = pid
+
+    compiler._cache_write = _cache_write
+except (ImportError, AttributeError):
+    pass
+from jaxrobust.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
 
 
 def _env(**extra):
@@ -54,7 +76,7 @@ class Proc:
     def __init__(self, out, *args, log, env=None):
         self.log = Path(log)
         self.fh = open(self.log, "w")
-        self.p = subprocess.Popen([sys.executable, "-m", "jaxrobust.cli", "montecarlo", *STUDY,
+        self.p = subprocess.Popen([sys.executable, "-c", BOOT, "montecarlo", *STUDY,
                                    "--out", str(out), *args], env=env or _env(),
                                   stdout=self.fh, stderr=subprocess.STDOUT, cwd=self.log.parent)
 
