@@ -9,6 +9,7 @@ without a traceback. Float64 is switched on here (the library never does).
 from __future__ import annotations
 
 import argparse
+import copy
 import sys
 from pathlib import Path
 
@@ -233,24 +234,35 @@ MC_SETTINGS = ("robot", "duration", "dt", "float32", "samples", "uncertainty", "
 
 
 def cmd_montecarlo(args) -> int:
-    from jaxrobust import distributed, montecarlo
+    from jaxrobust import distributed, montecarlo, perturb
     from jaxrobust import scenario as S
     job = distributed.check_args(args.coordinator, args.num_processes, args.process_id,
                                  args.distributed)
-    if not args.wait_timeout > 0:
-        raise S.ConfigError(f"--wait-timeout = {args.wait_timeout} is not allowed; expected > 0 s")
+    montecarlo.check_args(args)
     # What `jaxrobust merge` needs to rebuild the study, the files' contents included.
     info = {"command": "montecarlo", "settings": {k: getattr(args, k) for k in MC_SETTINGS},
             "config_file": args.config, "config": S.load_toml(args.config) if args.config
             else None, "gains_file": args.gains, "gains": _gains_table(args)}
-    if job is not None:  # before anything starts a JAX backend
+    if job is not None:
+        # A bad input is refused before this process joins the job (the others would wait
+        # for it), and the job is joined before anything starts a JAX backend.
+        conf = copy.deepcopy(info["config"] or {})
+        pert = conf.pop("perturbation", {})
+        for sec, vals in _overrides(args, gains=info["gains"]).items():
+            conf.setdefault(sec, {}).update(vals)
+        S.resolve(conf, robot=args.robot)
+        if args.plant_set is not None:
+            pert["plant_set"] = args.plant_set
+        try:
+            perturb.spec_from_dict(pert, args.uncertainty)
+        except ValueError as e:
+            raise S.ConfigError(str(e)) from None
         distributed.initialize(job, timeout_s=args.wait_timeout)
     return montecarlo.main(args, _scenario(args), info=info)
 
 
 def cmd_merge(args) -> int:
     import argparse
-    import copy
     import json
 
     import numpy as np
@@ -261,10 +273,15 @@ def cmd_merge(args) -> int:
     if not path.is_file():
         raise S.ConfigError(f"{path} does not exist: `jaxrobust merge` merges a run made by "
                             "`jaxrobust montecarlo` (or run that command again with --resume)")
-    info = json.loads(path.read_text())
-    st = info["settings"]
-    mc = argparse.Namespace(**st, out=args.out, merge_only=True, resume=True, no_progress=True,
-                            gains=None, config=None)
+    try:
+        info = json.loads(path.read_text())
+        st = info["settings"]
+        mc = argparse.Namespace(**{k: st[k] for k in MC_SETTINGS}, out=args.out,
+                                merge_only=True, resume=True, no_progress=True, gains=None,
+                                config=None)
+    except (ValueError, KeyError, TypeError) as e:
+        raise S.ConfigError(f"{path} is not the settings file of a `jaxrobust montecarlo` run "
+                            f"({type(e).__name__}: {e})") from None
     mc.no_worst_traces = bool(st.get("no_worst_traces")) or args.no_worst_traces
     o = _overrides(mc, gains=info.get("gains"))
     conf = copy.deepcopy(info.get("config") or {})

@@ -88,6 +88,13 @@ def initialize(kwargs: dict, timeout_s: float = 300.0, heartbeat_s: int = 100) -
         raise DistributedError(f"cannot join the jax.distributed job at "
                                f"{kwargs.get('coordinator_address') or 'the detected coordinator'}"
                                f" within {timeout_s:g} s: {str(e).splitlines()[0]}") from None
+    # The backends of a job exchange their devices as they start: start this one now, so
+    # that a process failing later (a bad scenario) is seen gone, not waited for.
+    try:
+        jax.devices()
+    except RuntimeError as e:
+        raise DistributedError(f"the job's processes did not all start their JAX backends: "
+                               f"{str(e).splitlines()[0]}") from None
 
 
 def client():
@@ -110,12 +117,15 @@ def fetch(key: str, timeout_s: float, what: str, sender: int | None = None, coun
     while True:
         left = t_end - time.monotonic()
         step = left if sender is None else min(left, 1.0)
+        t_call = time.monotonic()
         try:
             return json.loads(client().blocking_key_value_get(key, max(1, int(step * 1000))))
         except RuntimeError as e:
             if time.monotonic() >= t_end:
                 raise DistributedError(f"no {what} within {timeout_s:g} s "
                                        f"({str(e).splitlines()[0]})") from None
+            if time.monotonic() - t_call < 0.5 * step:  # an error, not a timeout: no spin
+                time.sleep(0.2)
         alive = live(count) if sender is not None else None
         if alive is not None and sender not in alive:
             raise DistributedError(f"process {sender} left the job before sending its {what} "

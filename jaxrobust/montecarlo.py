@@ -834,10 +834,8 @@ def command_spec(scn: S.Scenario, uncertainty: float, plant_set: str | None = No
     return spec
 
 
-def main(args, scn: S.Scenario, info: dict | None = None) -> int:
-    """The ``jaxrobust montecarlo`` command (and ``jaxrobust merge``: ``args.merge_only``).
-
-    ``info``: the command's settings, saved as ``OUT/command.json`` for ``merge``."""
+def check_args(args) -> None:
+    """The ``montecarlo`` command's numbers: a value out of range is a ``ConfigError``."""
     wait = getattr(args, "wait_timeout", 600.0)
     for name, val, ok, allowed in (
         ("--samples", args.samples, args.samples >= 1, "an integer >= 1"),
@@ -849,6 +847,14 @@ def main(args, scn: S.Scenario, info: dict | None = None) -> int:
     ):
         if not ok or (isinstance(val, float) and not np.isfinite(val)):
             raise S.ConfigError(f"{name} = {val} is not allowed; expected {allowed}")
+
+
+def main(args, scn: S.Scenario, info: dict | None = None) -> int:
+    """The ``jaxrobust montecarlo`` command (and ``jaxrobust merge``: ``args.merge_only``).
+
+    ``info``: the command's settings, saved as ``OUT/command.json`` for ``merge``."""
+    check_args(args)
+    wait = getattr(args, "wait_timeout", 600.0)
     spec = command_spec(scn, args.uncertainty, getattr(args, "plant_set", None))
     out = Path(args.out)
     pid, pcount = jax.process_index(), jax.process_count()
