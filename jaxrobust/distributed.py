@@ -184,6 +184,7 @@ def refuse(ns: str, error: str, count: int, timeout_s: float = 30.0) -> None:
             fetch(f"{ns}/ack/{q}", max(0.001, t_end - time.monotonic()), "", q, count)
         except DistributedError:
             pass
+    wait_left(count, max(0.0, t_end - time.monotonic()))
 
 
 def go_ahead(ns: str, token: str) -> None:
@@ -214,18 +215,30 @@ def wait_go_ahead(ns: str, pid: int, job_file, timeout_s: float) -> None:
         time.sleep(0.5)
 
 
+def wait_left(count: int, timeout_s: float = 30.0) -> None:
+    """Process 0: wait (``timeout_s`` at most) until the other processes have left the
+    job; one still connected when the service ends with process 0 is aborted by JAX."""
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        alive = live(count)
+        if alive is None or alive <= {0}:
+            return
+        time.sleep(0.2)
+
+
 def finished(ns: str, pid: int) -> None:
     """Processes ``> 0``: this process's chunks are all written."""
     publish(f"{ns}/done/{pid}", "done")
 
 
 def wait_finished(ns: str, count: int, timeout_s: float = 30.0) -> None:
-    """Process 0, every chunk on disk: let the other processes sign off before it (and
-    the coordination service with it) exits. A process that died after its last
-    chunk is not waited for past ``timeout_s``."""
+    """Process 0, every chunk on disk: let the other processes sign off and leave before
+    it (and the coordination service with it) exits. A process that died after its
+    last chunk is not waited for past ``timeout_s``."""
     t_end = time.monotonic() + timeout_s
     for q in range(1, count):
         try:
             fetch(f"{ns}/done/{q}", max(0.001, t_end - time.monotonic()), "", q, count)
         except DistributedError:
             pass
+    wait_left(count, max(0.0, t_end - time.monotonic()))

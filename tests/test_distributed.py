@@ -59,7 +59,8 @@ def _env(**extra):
     if cache:
         env["JAX_COMPILATION_CACHE_DIR"] = cache
         env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "1"
-    env.pop(montecarlo.FAULT_ENV, None)
+    for k in [k for k in env if k.startswith("SLURM_")] + [montecarlo.FAULT_ENV]:
+        env.pop(k, None)
     env.update(extra)
     return env
 
@@ -156,7 +157,7 @@ def two_process_run(tmp_path_factory):
     port = _free_port()
     procs = [Proc(d / "out", *_job_args(port, i), log=d / f"p{i}.log") for i in (0, 1)]
     rcs, logs = _finish(*procs)
-    assert rcs == [0, 0], logs
+    assert rcs == [0, 0] and "Check failure" not in logs, logs  # and no abort at exit
     return d / "out", procs
 
 
@@ -212,7 +213,7 @@ def test_killed_process_restarted_with_resume(reference, two_process_run, tmp_pa
 
     p1b = Proc(out, *_job_args(port, 1), "--resume", log=tmp_path / "p1b.log")
     rcs, logs = _finish(p0, p1b, timeout=max(1.0, deadline - time.monotonic()))
-    assert rcs == [0, 0], logs
+    assert rcs == [0, 0] and "Check failure" not in logs, logs
     assert "process 1 of 2: 2 samples written" in p1b.text()  # chunk 3 only
     # No finished chunk lost or recomputed: the files are the ones written before the kill.
     for k, st in kept.items():
@@ -229,15 +230,20 @@ def test_killed_process_restarted_with_resume(reference, two_process_run, tmp_pa
 
 
 def test_processes_with_other_settings_are_refused(tmp_path):
+    # Launched as under SLURM's srun: `--distributed` and JAX's cluster detection.
     out = tmp_path / "out"
-    port = _free_port()
-    p0 = Proc(out, *_job_args(port, 0), log=tmp_path / "p0.log")
-    p1 = Proc(out, *_job_args(port, 1), "--seed", "6", log=tmp_path / "p1.log")
+    slurm = dict(SLURM_JOB_ID="4242", SLURM_STEP_NODELIST="127.0.0.1", SLURM_NTASKS="2",
+                 JAX_COORDINATOR_PORT=str(_free_port()))
+    p0 = Proc(out, "--distributed", log=tmp_path / "p0.log",
+              env=_env(**slurm, SLURM_PROCID="0", SLURM_LOCALID="0"))
+    p1 = Proc(out, "--distributed", "--seed", "6", log=tmp_path / "p1.log",
+              env=_env(**slurm, SLURM_PROCID="1", SLURM_LOCALID="1"))
     rcs, logs = _finish(p0, p1)
     assert rcs == [2, 2], logs
+    assert "process 0 of 2" in p0.text() and "process 1 of 2" in p1.text(), logs
     for p in (p0, p1):
         assert "other settings than process 0" in p.text() and "seed: 6 vs 5" in p.text(), logs
-        assert "Traceback" not in p.text(), logs
+        assert "Traceback" not in p.text() and "Check failure" not in p.text(), logs
     assert not (out / "manifest.json").exists() and not (out / "chunks").exists()
 
 
