@@ -9,6 +9,11 @@ processes: the runtime's coordination service carries only a few small messages
 (its key-value store): every process's settings, checked against process 0's
 before anything compiles, and process 0's go-ahead once it has checked the folder.
 
+Liveness. Every process publishes a heartbeat in the key-value store (a counter, every
+``BEAT_S`` s, from a daemon thread); a process whose heartbeat has not moved for
+``STALE_S`` s is taken for gone. (The runtime's own ``get_live_nodes`` is a barrier of the
+live processes, not a poll: it serves only to wait until the others have left.)
+
 Faults. The job runs with ``jax_enable_recoverability``: a process that dies
 (SIGKILL, a lost node) does not take the others down, and the same process
 restarted with ``--resume`` rejoins the job, skips the chunks it had finished and
@@ -20,11 +25,17 @@ process finishes the run alone with ``jaxrobust montecarlo --resume``).
 
 from __future__ import annotations
 
+import atexit
 import json
 import os
+import threading
 import time
+import uuid
 
 from jaxrobust.scenario import ConfigError
+
+BEAT_S = 2.0  # heartbeat period
+STALE_S = 30.0  # a heartbeat that has not moved for this long: the process is gone
 
 
 class DistributedError(RuntimeError):
@@ -95,6 +106,59 @@ def initialize(kwargs: dict, timeout_s: float = 300.0, heartbeat_s: int = 100) -
     except RuntimeError as e:
         raise DistributedError(f"the job's processes did not all start their JAX backends: "
                                f"{str(e).splitlines()[0]}") from None
+    _start_heartbeat(jax.process_index())
+
+
+_BEAT = {"stop": threading.Event(), "thread": None}
+
+
+def _start_heartbeat(pid: int) -> None:
+    """Publish ``jaxrobust/beat/<pid>`` = ``<this start's token>:<counter>`` every
+    ``BEAT_S`` s until the process ends (stopped before JAX shuts its client down)."""
+    token = uuid.uuid4().hex[:8]
+
+    def beat():
+        n = 0
+        while not _BEAT["stop"].is_set():
+            c = client()
+            if c is None:
+                return
+            try:
+                c.key_value_set(f"jaxrobust/beat/{pid}", f"{token}:{n}", allow_overwrite=True)
+            except Exception:  # the service is gone: nothing more to say
+                return
+            n += 1
+            _BEAT["stop"].wait(BEAT_S)
+
+    def stop():
+        _BEAT["stop"].set()
+        if _BEAT["thread"] is not None:
+            _BEAT["thread"].join(timeout=5.0)
+
+    _BEAT["thread"] = threading.Thread(target=beat, name="jaxrobust-heartbeat", daemon=True)
+    _BEAT["thread"].start()
+    atexit.register(stop)  # runs before jax's own shutdown (registered earlier)
+
+
+class Peers:
+    """Process 0's view of the others' heartbeats: :meth:`gone` once one has not moved
+    for ``stale_s`` (counted from the first look, for one not seen yet)."""
+
+    def __init__(self, count: int, stale_s: float = STALE_S):
+        self.count, self.stale_s = count, stale_s
+        self.seen: dict = {}  # q -> (value, monotonic time it changed)
+
+    def gone(self, q: int) -> bool:
+        try:
+            v = client().key_value_try_get(f"jaxrobust/beat/{q}")
+        except Exception:  # not published yet
+            v = None
+        now = time.monotonic()
+        old = self.seen.get(q)
+        if old is None or old[0] != v:
+            self.seen[q] = (v, now)
+            return False
+        return now - old[1] > self.stale_s
 
 
 def client():
@@ -112,8 +176,9 @@ def publish(key: str, value) -> None:
 
 def fetch(key: str, timeout_s: float, what: str, sender: int | None = None, count: int = 0):
     """Process-to-process message ``key`` (waiting up to ``timeout_s``; if ``sender`` of
-    ``count`` processes leaves the job before it sends it, at once)."""
+    ``count`` processes stops its heartbeat before it sends it, about ``STALE_S`` s)."""
     t_end = time.monotonic() + timeout_s
+    peers = Peers(count) if sender is not None else None
     while True:
         left = t_end - time.monotonic()
         step = left if sender is None else min(left, 1.0)
@@ -126,19 +191,9 @@ def fetch(key: str, timeout_s: float, what: str, sender: int | None = None, coun
                                        f"({str(e).splitlines()[0]})") from None
             if time.monotonic() - t_call < 0.5 * step:  # an error, not a timeout: no spin
                 time.sleep(0.2)
-        alive = live(count) if sender is not None else None
-        if alive is not None and sender not in alive:
+        if peers is not None and peers.gone(sender):
             raise DistributedError(f"process {sender} left the job before sending its {what} "
                                    "(see its output)")
-
-
-def live(count: int) -> set | None:
-    """The process ids that the coordination service sees alive now (``None``: it
-    cannot say)."""
-    try:
-        return set(client().get_live_nodes(list(range(count))))
-    except (RuntimeError, AttributeError):
-        return None
 
 
 def differences(a: dict, b: dict, prefix: str = "") -> list[str]:
@@ -217,13 +272,21 @@ def wait_go_ahead(ns: str, pid: int, job_file, timeout_s: float) -> None:
 
 def wait_left(count: int, timeout_s: float = 30.0) -> None:
     """Process 0: wait (``timeout_s`` at most) until the other processes have left the
-    job; one still connected when the service ends with process 0 is aborted by JAX."""
-    t_end = time.monotonic() + timeout_s
-    while time.monotonic() < t_end:
-        alive = live(count)
-        if alive is None or alive <= {0}:
-            return
-        time.sleep(0.2)
+    job; one still connected when the service ends with process 0 is aborted by JAX.
+    ``get_live_nodes`` returns once every live process has called it, and the others
+    never do: so it returns when they have left (or died)."""
+    if count < 2 or timeout_s <= 0:
+        return
+    t = threading.Thread(target=_live_nodes, args=(count,), daemon=True)
+    t.start()
+    t.join(timeout_s)
+
+
+def _live_nodes(count: int) -> None:
+    try:
+        client().get_live_nodes(list(range(count)))
+    except Exception:
+        pass
 
 
 def finished(ns: str, pid: int) -> None:

@@ -437,15 +437,16 @@ def job_timing(out, cfg, wall_s: float | None = None) -> dict:
 
 def _wait_for_chunks(chunks_dir, n_chunks, chunk, n_samples, pcount, timeout_s, progress,
                      poll_s: float = 0.5) -> None:
-    """Process 0: wait until every chunk file is complete. A process seen gone (by the
-    coordination service) for ``timeout_s`` while chunks of its are missing ends the
-    wait with a ``DistributedError``; restarted with ``--resume`` in time, it rejoins."""
+    """Process 0: wait until every chunk file is complete. A process gone (its heartbeat
+    stopped) for ``timeout_s`` while chunks of its are missing ends the wait with a
+    ``DistributedError``; restarted with ``--resume`` in time, it rejoins."""
     missing = set(range(n_chunks))
+    peers = distributed.Peers(pcount)
     gone_since: dict = {}
     said = False
     while True:
-        alive = distributed.live(pcount)  # before the scan: a process that wrote its last
-        for k in sorted(missing):         # chunk and left is not taken for a lost one
+        alive = {q for q in range(pcount) if not peers.gone(q)}  # before the scan: one that
+        for k in sorted(missing):  # wrote its last chunk and left is not taken for lost
             if _chunk_ok(chunks_dir, k, chunk, n_samples):
                 missing.discard(k)
         if not missing:
@@ -458,7 +459,7 @@ def _wait_for_chunks(chunks_dir, n_chunks, chunk, n_samples, pcount, timeout_s, 
             said = True
         now = time.monotonic()
         for q, ks in owners.items():
-            if alive is None or q in alive:
+            if q in alive:
                 if gone_since.pop(q, None) is not None:
                     print(f"process 0: process {q} is back", flush=True)
             elif q not in gone_since:
