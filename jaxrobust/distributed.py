@@ -31,6 +31,7 @@ import os
 import threading
 import time
 import uuid
+from pathlib import Path
 
 from jaxrobust.scenario import ConfigError
 
@@ -258,7 +259,7 @@ def wait_go_ahead(ns: str, pid: int, job_file, timeout_s: float) -> None:
     t0 = time.monotonic()
     while True:
         try:
-            if json.loads(open(job_file).read()).get("token") == msg["token"]:
+            if json.loads(Path(job_file).read_text()).get("token") == msg["token"]:
                 return
         except (OSError, ValueError):
             pass
