@@ -78,7 +78,8 @@ def main():
     report["machine"]["load_end"] = os.getloadavg()
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(report, indent=2))
-    print(f"\n| samples | wall s | compile s | run s | engine sample-steps/s |\n|---|---|---|---|---|")
+    print("\n| samples | wall s | compile s | run s | engine sample-steps/s |")
+    print("|---|---|---|---|---|")
     for r in runs:
         print(f"| {r['samples']} | {r['wall_s']:.1f} | {r['compile_s']:.1f} | {r['run_s']:.1f} | "
               f"{r.get('sample_steps_per_s', float('nan')):,.0f} |")

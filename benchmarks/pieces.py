@@ -175,7 +175,7 @@ def main():
     hlo = f.lower(jnp.arange(B, dtype=jnp.int32), arrays).compile().as_text()
     comps = computations(hlo)
     stage = step = None
-    for k, lines in comps.items():
+    for lines in comps.values():
         for line in lines:
             if " while(" not in line:
                 continue

@@ -11,8 +11,8 @@ import json
 from pathlib import Path
 
 import numpy as np
-
 from conftest import fast_jit
+
 from jaxrobust import rollout as ro
 from jaxrobust import scenario
 
