@@ -4,9 +4,11 @@ Engine (:func:`run`):
 
 * sample ``i`` = :func:`jaxrobust.perturb.draw` of ``(seed, i)`` applied to the
   nominal model, disturbance and start; the controller keeps the nominal model;
-* ``jit(vmap(sample))`` over chunks of ``chunk`` indices, the chunk axis sharded
-  over every local device (``jax.sharding``; on a CPU, start Python with
-  ``XLA_FLAGS=--xla_force_host_platform_device_count=2`` for two devices);
+* ``jit(vmap(sample))`` over chunks of ``chunk`` indices, the chunk axis split over
+  every local device by ``jax.shard_map`` (XLA:CPU runs a program on about one core;
+  the ``jaxrobust`` commands create one host device per core, see
+  :mod:`jaxrobust.xla_setup`; a script sets ``XLA_FLAGS=
+  --xla_force_host_platform_device_count=N`` itself before JAX starts);
 * several processes (``jaxrobust montecarlo --coordinator/--num-processes/
   --process-id`` or ``--distributed``; :mod:`jaxrobust.distributed`): after
   ``jax.distributed.initialize()`` process ``p`` of ``P`` takes chunks ``k`` with

@@ -204,10 +204,9 @@ def value_and_grad(loss, mask: Params, mode: str = "reverse"):
     """``(p, batch) -> ((loss, aux), grad)`` of ``loss`` w.r.t. the tuned entries of ``p``
     (frozen entries get exactly 0).
 
-    ``"forward"``: forward-mode sensitivities, one ``jvp`` per tuned parameter, all of them
-    carried through the rollout together (``vmap`` over the tangent basis, so the primal
-    rollout runs once and the ~14 tangents ride along it as a batch), as DiffTune does.
-    Nothing is stored for a backward pass, so memory does not grow with the horizon.
+    ``"forward"``: forward-mode sensitivities, one ``jvp`` per tuned parameter, run one
+    after another (:func:`forward_jacobian`). Nothing is stored for a backward pass, so
+    memory does not grow with the horizon.
     ``"reverse"``: ``jax.value_and_grad`` (reverse mode through the ``lax.scan``; the RK4
     step is under ``jax.checkpoint`` when the rollout config says so).
     """
@@ -229,8 +228,7 @@ def value_and_grad(loss, mask: Params, mode: str = "reverse"):
 
 def forward_jacobian(f, p: Params, mask: Params):
     """``(f(p), df/dp, aux)`` for ``f(p) -> (value, aux)`` by forward mode: one ``jvp``
-    per tuned entry of ``p`` (where ``mask`` is 1), all carried through ``f`` together
-    (``vmap`` over the tangent basis: the primal runs once). ``df/dp`` is a ``Params``
+    per tuned entry of ``p`` (where ``mask`` is 1), one after another. ``df/dp`` is a ``Params``
     whose leaves have ``value``'s shape appended after their own; frozen entries are 0."""
     leaves, tdef = jax.tree_util.tree_flatten(mask)
     where = [np.flatnonzero(np.ravel(np.asarray(m)) > 0) for m in leaves]
@@ -252,9 +250,12 @@ def forward_jacobian(f, p: Params, mask: Params):
     def directional(v):
         return jax.jvp(f, (p,), (tangent(v),), has_aux=True)
 
-    value, dvalue, aux = jax.vmap(directional, out_axes=(None, 0, None))(
-        jnp.eye(dim, dtype=dtype))
-    return value, tangent(dvalue), aux
+    # One directional derivative after another (``lax.map``): the same program runs
+    # ``dim`` times. Carrying the tangents together (``vmap`` over the basis, the primal
+    # run once) made XLA:CPU's compile of the scalar-level rollout exceed 20 GB.
+    value, dvalue, aux = jax.lax.map(directional, jnp.eye(dim, dtype=dtype))
+    first = lambda tree: jax.tree_util.tree_map(lambda a: a[0], tree)
+    return first(value), tangent(dvalue), first(aux)
 
 
 def horizon_cost_function(scn: S.Scenario, spec: perturb.Spec, *, seed: int = 0,
