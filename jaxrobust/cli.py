@@ -52,8 +52,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--samples", type=int, default=256)
     s.add_argument("--uncertainty", type=float, default=0.2)
     s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--chunk", type=int, default=1024,
-                   help="samples per compiled batch, split over the devices (default 1024)")
+    s.add_argument("--chunk", type=int, default=2048,
+                   help="largest number of samples per compiled batch, split over the "
+                        "devices (default 2048)")
     s.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
     s.add_argument("--spec-p", type=float, default=1e-3,
                    help="spec: ||e_p|| after T_s below this (m) for the success probability")

@@ -235,9 +235,11 @@ def run(scn: S.Scenario, spec: perturb.Spec, n_samples: int, seed: int, out, *,
     nd = len(devices)
     pid, pcount = jax.process_index(), jax.process_count()
     chunk = max(nd, (chunk // nd) * nd)  # divisible by the device count
-    # No chunk larger than an even share of the samples: a small run is not padded to a
-    # full chunk, and every process of a job gets work.
-    chunk = min(chunk, -(-n_samples // (nd * pcount)) * nd)
+    # The samples split evenly over the chunks (and every process of a job gets work):
+    # the last chunk is not padded to full size (4160 samples in chunks of 2048 would
+    # compute 6144), chunks stay divisible by the device count.
+    n_chunks = max(-(-n_samples // chunk), pcount)
+    chunk = min(chunk, -(-n_samples // (n_chunks * nd)) * nd)
     cfg = mc_rollout_config(scn)
     manifest = _manifest(scn, spec, n_samples, seed, chunk, cfg)
     multi = pcount > 1

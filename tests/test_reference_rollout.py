@@ -18,10 +18,11 @@ from jaxrobust import scenario
 
 DATA = json.loads((Path(__file__).parent / "data" / "reference_rollout_37b1d7f.json").read_text())
 # Metrics that are differences of nearly equal numbers get an absolute floor: 1 - e_eta is
-# ~1e-6 (its last bits are round-off of e_eta ~ 1), e_N is pure round-off (~1e-17) on a
-# six-joint pose task, which has no null space.
+# ~1e-6 (its last bits are round-off of e_eta ~ 1); e_N is pure round-off (~1e-17) on a
+# six-joint pose task, which has no null space; z(0) and V(0) are round-off too (~1e-14:
+# the start is the inverse-kinematics solution of the desired pose).
 ABS_FLOOR = {"one_minus_eta_max": 1e-15, "one_minus_eta_final": 1e-15,
-             "e_N_rms": 1e-12, "e_N_max": 1e-12}
+             "e_N_rms": 1e-12, "e_N_max": 1e-12, "z0": 1e-12, "V0": 1e-12, "phi0": 1e-12}
 
 
 def test_default_scenario_rolls_out_as_before():
