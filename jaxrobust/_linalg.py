@@ -157,36 +157,15 @@ def materialize(tree):
 
 def eigvalsh_jacobi(A, sweeps: int = 8):
     """Eigenvalues (unsorted) of a small symmetric ``(n, n)`` matrix by cyclic Jacobi
-    rotations, without LAPACK.
+    rotations, without LAPACK: :func:`eigvalsh_sym` on its entries.
 
     XLA:CPU's batched LAPACK ``eigvalsh`` (``lapack_dsyevd_ffi``, which splits the batch
     over a thread pool) deadlocked at random when two host devices ran it at the same
     time (gdb: both device threads waiting on its ``BlockingCounter``); this is plain
-    arithmetic. Each sweep zeroes every off-diagonal entry once (the rotation of
-    Numerical Recipes 11.1); convergence is quadratic, so 8 sweeps leave the
-    off-diagonal at round-off for the 3x3 to 7x7 matrices used here.
+    arithmetic.
     """
     n = A.shape[-1]
-    tiny = jnp.finfo(A.dtype).tiny
-
-    def sweep(_, A):
-        for p in range(n - 1):
-            for q in range(p + 1, n):
-                apq, app, aqq = A[p, q], A[p, p], A[q, q]
-                nz = jnp.abs(apq) > tiny
-                theta = (aqq - app) / (2.0 * jnp.where(nz, apq, 1.0))
-                t = jnp.where(theta >= 0, 1.0, -1.0) / (jnp.abs(theta)
-                                                       + jnp.sqrt(theta * theta + 1.0))
-                t = jnp.where(nz, t, 0.0)
-                c = 1.0 / jnp.sqrt(t * t + 1.0)
-                s = t * c
-                rp, rq = A[p, :], A[q, :]
-                A = A.at[p, :].set(c * rp - s * rq).at[q, :].set(s * rp + c * rq)
-                cp, cq = A[:, p], A[:, q]
-                A = A.at[:, p].set(c * cp - s * cq).at[:, q].set(s * cp + c * cq)
-        return A
-
-    return jnp.diagonal(jax.lax.fori_loop(0, sweeps, sweep, A))
+    return jnp.stack(eigvalsh_sym([[A[i, j] for j in range(n)] for i in range(n)], sweeps))
 
 
 def vec3(a):
@@ -269,40 +248,40 @@ def congruence3(R, S):
     return (entry(0, 0), entry(1, 1), entry(2, 2), entry(0, 1), entry(1, 2), entry(0, 2))
 
 
-def eigvalsh_sym(A, sweeps: int = 6):
+def _jacobi_rotation(app, aqq, apq, tiny):
+    """``(c, s)`` of the Jacobi rotation that zeroes ``apq`` (Numerical Recipes 11.1)."""
+    nz = jnp.abs(apq) > tiny
+    theta = (aqq - app) / (2.0 * jnp.where(nz, apq, 1.0))
+    t = jnp.where(theta >= 0, 1.0, -1.0) / (jnp.abs(theta) + jnp.sqrt(theta * theta + 1.0))
+    t = jnp.where(nz, t, 0.0)
+    c = 1.0 / jnp.sqrt(t * t + 1.0)
+    return c, t * c
+
+
+def eigvalsh_sym(A, sweeps: int = 8):
     """Eigenvalues (unsorted) of a small symmetric matrix given as a nested list
     ``A[i][j]`` of scalars (both triangles), by cyclic Jacobi rotations.
 
-    The scalar form of :func:`eigvalsh_jacobi` (the same rotations, Numerical Recipes
-    11.1), for the hot path: every entry is one batch vector. Convergence is
-    quadratic; 6 sweeps leave the off-diagonal at round-off for the 3x3 to 7x7
-    Gram matrices ``J J^T`` of the rollout's singularity check (tested against
-    LAPACK).
+    Each sweep zeroes every off-diagonal entry once; convergence is quadratic, so 8
+    sweeps leave the off-diagonal at round-off for the 3x3 to 7x7 matrices used here
+    (tested against LAPACK). Scalar-level, for the hot path: every entry is one batch
+    vector, and the rows and columns each rotation writes are materialised (every later
+    rotation reads them).
     """
     n = len(A)
     tiny = jnp.finfo(jnp.result_type(A[0][0])).tiny
-    A = [[A[i][j] for j in range(n)] for i in range(n)]
 
     def sweep(_, A):
         A = [list(r) for r in A]
         for p in range(n - 1):
             for q in range(p + 1, n):
-                apq, app, aqq = A[p][q], A[p][p], A[q][q]
-                nz = jnp.abs(apq) > tiny
-                theta = (aqq - app) / (2.0 * jnp.where(nz, apq, 1.0))
-                t = jnp.where(theta >= 0, 1.0, -1.0) / (jnp.abs(theta)
-                                                       + jnp.sqrt(theta * theta + 1.0))
-                t = jnp.where(nz, t, 0.0)
-                c = 1.0 / jnp.sqrt(t * t + 1.0)
-                s = t * c
-                c, s = materialize((c, s))
+                c, s = materialize(_jacobi_rotation(A[p][p], A[q][q], A[p][q], tiny))
                 rp, rq = A[p], A[q]
                 A[p] = [c * x - s * y for x, y in zip(rp, rq, strict=True)]
                 A[q] = [s * x + c * y for x, y in zip(rp, rq, strict=True)]
                 for r in range(n):
                     x, y = A[r][p], A[r][q]
                     A[r][p], A[r][q] = c * x - s * y, s * x + c * y
-                # Every later rotation reads the two rows and columns just written.
                 rows = materialize((A[p], A[q], [A[r][p] for r in range(n)],
                                     [A[r][q] for r in range(n)]))
                 A[p], A[q] = list(rows[0]), list(rows[1])
@@ -310,8 +289,13 @@ def eigvalsh_sym(A, sweeps: int = 6):
                     A[r][p], A[r][q] = rows[2][r], rows[3][r]
         return [tuple(r) for r in A]
 
-    A = jax.lax.fori_loop(0, sweeps, sweep, [tuple(r) for r in A])
+    A = jax.lax.fori_loop(0, sweeps, sweep, [tuple(A[i][j] for j in range(n)) for i in range(n)])
     return [A[i][i] for i in range(n)]
+
+
+def entries(x) -> list:
+    """A ``(n,)`` array (or a sequence) as a list of its ``n`` scalars."""
+    return [x[i] for i in range(len(x))]
 
 
 def gram_lower(cols):

@@ -162,9 +162,6 @@ def prepare(model: Robot) -> Prepared:
     return Prepared(kinematics.kin_params(model), dynamics.dyn_params(model))
 
 
-def _entries(x):
-    return [x[i] for i in range(len(x))]
-
 
 def _kinematic_terms(model: Robot, prep: Prepared, gains: Gains, cfg: ControllerConfig, traj,
                      q, phi_d, t, e_ref, obstacles):
@@ -188,7 +185,7 @@ def _kinematic_terms(model: Robot, prep: Prepared, gains: Gains, cfg: Controller
         omega_d = traj.angular_velocity(t)
         v += [omega_d[i] - gains.K_o[i] * e_phi[1 + i] for i in range(3)]
     if cfg.criteria:
-        g = _entries(subtasks.auxiliary_velocity(
+        g = la.entries(subtasks.auxiliary_velocity(
             model, jnp.stack(list(q)), cfg.criteria, gains.weights, gains.k, task_rows=m,
             obstacles=obstacles, adaptive_joint_limits=cfg.adaptive_joint_limits))
     else:
@@ -279,8 +276,8 @@ def reference(model: Robot, gains: Gains, cfg: ControllerConfig, traj, q, phi_d,
     ``e_ref (4,)``: the previous error quaternion, to keep ``e_phi``'s sign continuous.
     """
     (cols, v, g), (_, e_p, e_phi) = _kinematic_terms(
-        model, prepare(model), gains, cfg, traj, _entries(q), _entries(phi_d), t,
-        _entries(e_ref), obstacles)
+        model, prepare(model), gains, cfg, traj, la.entries(q), la.entries(phi_d), t,
+        la.entries(e_ref), obstacles)
     factor = _factor(cfg, cols)
     y = la.cho_solve_list(factor, [a - b for a, b in zip(v, la.times_columns(cols, g),
                                                            strict=True)])
@@ -298,9 +295,9 @@ def control(model: Robot, gains: Gains, cfg: ControllerConfig, traj, t, q, qd, p
             obstacles=None) -> Control:
     """The law (28) at one instant (arrays in and out: :func:`law` packed);
     ``model`` is the nominal robot the controller believes."""
-    qd_s = _entries(qd)
-    c = law(model, prepare(model), gains, cfg, traj, jnp.asarray(t), _entries(q), qd_s,
-            _entries(phi_d), _entries(e_ref), obstacles)
+    qd_s = la.entries(qd)
+    c = law(model, prepare(model), gains, cfg, traj, jnp.asarray(t), la.entries(q), qd_s,
+            la.entries(phi_d), la.entries(e_ref), obstacles)
     vec = lambda xs: jnp.stack(list(xs))
     z = c.r_q + task_error_terms(cfg, c.e_p, c.e_phi)
     J = jnp.stack([jnp.stack([col[a] for col in c.cols]) for a in range(cfg.m)])

@@ -63,7 +63,7 @@ def dyn_params(robot: Robot) -> DynParams:
     """:class:`DynParams` of ``robot``."""
     n = robot.dof
     mass, com, inertia = link_inertials(robot)
-    per = lambda x: [x[i] for i in range(n)]
+    per = la.entries
     return DynParams(per(mass), [la.vec3(com[i]) for i in range(n)],
                      [la.sym3(inertia[i]) for i in range(n)], per(robot.armature),
                      per(robot.viscous), per(robot.coulomb_pos), per(robot.coulomb_neg),
@@ -178,14 +178,11 @@ def _vector(xs):
     return jnp.stack(la.materialize(xs))
 
 
-def _entries(x):
-    return [x[i] for i in range(len(x))]
-
 
 def inverse_dynamics(robot: Robot, q, qd, qdd):
     """Joint torques ``M qdd + C qd + G`` ``(n,)`` N m (friction excluded) by RNEA."""
     ch, dp, inert = _setup(robot, q)
-    qd, qdd = _entries(qd), _entries(qdd)
+    qd, qdd = la.entries(qd), la.entries(qdd)
     tau = newton_euler(ch, inert, qd, qd, qdd, dp.gravity)
     return _vector([t + a * x for t, a, x in zip(tau, dp.armature, qdd, strict=True)])
 
@@ -203,8 +200,8 @@ def reference_torque(robot: Robot, q, qd, qd_r, qdd_r):
     which :func:`newton_euler` evaluates in one pass (no ``C`` is formed).
     """
     ch, dp, inert = _setup(robot, q)
-    return _vector(reference_torque_terms(dp, ch, inert, _entries(qd), _entries(qd_r),
-                                          _entries(qdd_r)))
+    return _vector(reference_torque_terms(dp, ch, inert, la.entries(qd), la.entries(qd_r),
+                                          la.entries(qdd_r)))
 
 
 def reference_torque_terms(dp: DynParams, ch, inert: Inertials, qd, qd_r, qdd_r):
@@ -283,7 +280,7 @@ def mass_matrix(robot: Robot, q):
 
 def friction(robot: Robot, qd):
     """Friction torque ``F(qd)`` ``(n,)`` N m (smoothed asymmetric Coulomb, viscous, sigmoid)."""
-    return _vector(friction_terms(dyn_params(robot), _entries(qd)))
+    return _vector(friction_terms(dyn_params(robot), la.entries(qd)))
 
 
 def friction_terms(dp: DynParams, qd):
@@ -302,7 +299,7 @@ def friction_terms(dp: DynParams, qd):
 def forward_dynamics(robot: Robot, q, qd, tau):
     """Joint accelerations ``qdd (n,)`` rad/s^2 from ``tau (n,)`` N m, friction included."""
     ch, dp, inert = _setup(robot, q)
-    qd = _entries(qd)
+    qd = la.entries(qd)
     F = friction_terms(dp, qd)
     return _vector(forward_dynamics_terms(dp, ch, inert, qd,
                                           [tau[i] - F[i] for i in range(robot.dof)]))
@@ -329,7 +326,7 @@ def coriolis_times(robot: Robot, q, qd, v):
     bilinear Newton-Euler pass of :func:`newton_euler`, gravity- and acceleration-free."""
     ch, _, inert = _setup(robot, q)
     zero = [jnp.zeros_like(qd[0])] * len(qd)
-    return _vector(newton_euler(ch, inert, _entries(qd), _entries(v), zero, None))
+    return _vector(newton_euler(ch, inert, la.entries(qd), la.entries(v), zero, None))
 
 
 def plant_terms(robot: Robot, q, qd):
@@ -337,7 +334,7 @@ def plant_terms(robot: Robot, q, qd):
     forward-dynamics step needs."""
     ch, dp, inert = _setup(robot, q)
     M = la.materialize(composite_mass_matrix(dp, ch, inert))
-    qd = _entries(qd)
+    qd = la.entries(qd)
     h = newton_euler(ch, inert, qd, qd, [jnp.zeros_like(x) for x in qd], dp.gravity)
     return jnp.stack([jnp.stack(row) for row in M]), _vector(h)
 

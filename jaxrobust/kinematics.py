@@ -64,11 +64,9 @@ class KinParams(NamedTuple):
 
 def kin_params(robot: Robot) -> KinParams:
     """:class:`KinParams` of ``robot``."""
-    n = robot.dof
-    ca, sa = jnp.cos(robot.alpha), jnp.sin(robot.alpha)
-    return KinParams([ca[i] for i in range(n)], [sa[i] for i in range(n)],
-                     [robot.a[i] for i in range(n)], [robot.d[i] for i in range(n)],
-                     [robot.offset[i] for i in range(n)], la.columns(robot.base_R),
+    per = la.entries
+    return KinParams(per(jnp.cos(robot.alpha)), per(jnp.sin(robot.alpha)), per(robot.a),
+                     per(robot.d), per(robot.offset), la.columns(robot.base_R),
                      la.vec3(robot.base_p), la.columns(robot.tool_R), la.vec3(robot.tool_p))
 
 

@@ -274,9 +274,6 @@ def _same_kinematics(plant: Robot, model: Robot) -> bool:
         getattr(plant, f) is getattr(model, f) for f in KINEMATIC_FIELDS)
 
 
-def _entries(x):
-    return [x[i] for i in range(len(x))]
-
 
 def _max_abs(xs):
     out = jnp.abs(xs[0])
@@ -344,7 +341,7 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
     K = amp.shape[1]
     dist = [([amp[j, k] for k in range(K)], [freq[j, k] for k in range(K)],
              [phase[j, k] for k in range(K)], disturbance.bias[j]) for j in range(n)]
-    tau_max, q_min, q_max = (_entries(x) for x in (plant.tau_max, plant.q_min, plant.q_max))
+    tau_max, q_min, q_max = (la.entries(x) for x in (plant.tau_max, plant.q_min, plant.q_max))
 
     def xi_at(t):  # the disturbance xi_d(t), n scalars
         out = []
@@ -446,7 +443,7 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
             kq, kqd = jax.random.split(jax.random.fold_in(key, k))
             mq = noise.q * jax.random.normal(kq, (n,), dtype)
             mqd = noise.qd * jax.random.normal(kqd, (n,), dtype)
-            meas = (_entries(mq), _entries(mqd))
+            meas = (la.entries(mq), la.entries(mqd))
         else:
             meas = None
         x = (state.q, state.qd, state.phi_d)
@@ -561,10 +558,10 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
                            (j + 1) * cfg.trace_every * dt, state.t_fail)
         return state._replace(status=new_status, t_fail=t_fail), (row, sig, manip)
 
-    q0 = [x + anchor for x in _entries(init.q)]
-    qd0 = [x + anchor for x in _entries(init.qd)]
-    phi0 = [x + anchor for x in _entries(traj.phi_d0.astype(dtype))]
-    e_ref0 = [x + anchor for x in _entries(init.e_ref)]
+    q0 = [x + anchor for x in la.entries(init.q)]
+    qd0 = [x + anchor for x in la.entries(init.qd)]
+    phi0 = [x + anchor for x in la.entries(traj.phi_d0.astype(dtype))]
+    e_ref0 = [x + anchor for x in la.entries(init.e_ref)]
     first0 = (zero, [zero] * n, (zero,) * 3, (zero,) * 4) if noise is None else ()
     acc0 = dict(n_after=zero, e_p_sq=zero, e_p_max=zero, e_eps_sq=zero, e_eps_max=zero,
                 ome_max=zero, e_N_sq=zero, e_N_max=zero, z_sup=zero, tau_peak=zero,
