@@ -27,7 +27,7 @@ the same bits as an uninterrupted one (tested). Across device counts the draws,
 plants and status are bit-identical, and the rollout results agree to
 round-off: XLA:CPU does not compile the per-device program to the same
 arithmetic for another device count, and the last bit differs (seen: 1 ulp;
-tested to 1e-12 on two forced host devices).
+tested to 1e-10 on two forced host devices; seen: 1 ulp to 2e-12).
 Pure noise such as ``e_N`` on a task with no null space (~1e-17) has no
 reproducible digits.
 """

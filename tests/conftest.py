@@ -3,16 +3,12 @@ library itself never touches ``jax.config``)."""
 
 import os
 
-# The tests check numerics, not speed, and most of their time is compilation: every program
-# (those the library jits itself, and the tests' subprocesses) compiles with XLA:CPU's older
-# loop emitters (about 1.5-2x faster to compile the closed loop, benchmarks/RESULTS.md) and
-# without LLVM's optimisation passes. Set before the CPU backend starts.
-_TEST_FLAGS = {"xla_cpu_use_fusion_emitters": "false", "xla_backend_optimization_level": "0",
-               "xla_llvm_disable_expensive_passes": "true"}
-for _name, _value in _TEST_FLAGS.items():
-    if _name not in os.environ.get("XLA_FLAGS", ""):
-        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
-                                   + f" --{_name}={_value}").strip()
+# XLA:CPU's older loop emitters compile the closed loop about 1.5-2x faster here (see
+# benchmarks/RESULTS.md); the tests check numerics, not speed. Set before the CPU backend
+# starts, and inherited by the tests' subprocesses.
+if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
+                               + " --xla_cpu_use_fusion_emitters=false").strip()
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
