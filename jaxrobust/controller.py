@@ -203,6 +203,16 @@ def _factor(cfg: ControllerConfig, cols):
     return la.cholesky(la.materialize(A))
 
 
+def _reference_velocity(cfg: ControllerConfig, cols, v, g):
+    """``(factor, y, qd_r)``: ``qd_r = g + J^T y`` with ``(J J^T + lambda^2 I) y = v - J g``,
+    i.e. ``J^+ v + (I - J^+ J) g`` by one solve; ``factor`` is the Cholesky factor."""
+    factor = _factor(cfg, cols)
+    y = la.cho_solve_list(factor, [a - b for a, b in zip(v, la.times_columns(cols, g),
+                                                           strict=True)])
+    qd_r = [a + b for a, b in zip(g, la.transpose_times_columns(cols, y), strict=True)]
+    return factor, y, qd_r
+
+
 def law(model: Robot, prep: Prepared, gains: Gains, cfg: ControllerConfig, traj, t, q, qd,
         phi_d, e_ref, obstacles=None) -> Law:
     """The law (28) at one instant, at scalar level: ``q, qd`` ``n`` scalars, ``phi_d`` and
@@ -225,12 +235,8 @@ def law(model: Robot, prep: Prepared, gains: Gains, cfg: ControllerConfig, traj,
         lambda q_, phi_, t_: _kinematic_terms(model, prep, gains, cfg, traj, q_, phi_, t_,
                                               e_ref, obstacles),
         (list(q), list(phi_d), t), (list(qd), list(dphi_d), jnp.ones_like(t)), has_aux=True)
-    factor = _factor(cfg, cols)
-    y = la.cho_solve_list(factor, [a - b for a, b in zip(v, la.times_columns(cols, g),
-                                                           strict=True)])
-    y = la.materialize(y)
-    qd_r = la.materialize([a + b for a, b in zip(g, la.transpose_times_columns(cols, y),
-                                                 strict=True)])
+    factor, y, qd_r = _reference_velocity(cfg, cols, v, g)
+    y, qd_r = la.materialize((y, qd_r))  # read by every term of qdd_r and of the law
     Jd_y = la.materialize(la.transpose_times_columns(dcols, y))
     rhs = la.materialize([a - b - c - d for a, b, c, d in zip(
         dv, la.times_columns(cols, dg), la.times_columns(dcols, qd_r),
@@ -279,10 +285,7 @@ def reference(model: Robot, gains: Gains, cfg: ControllerConfig, traj, q, phi_d,
     (cols, v, g), (_, e_p, e_phi) = _kinematic_terms(
         model, prepare(model), gains, cfg, traj, la.entries(q), la.entries(phi_d), t,
         la.entries(e_ref), obstacles)
-    factor = _factor(cfg, cols)
-    y = la.cho_solve_list(factor, [a - b for a, b in zip(v, la.times_columns(cols, g),
-                                                           strict=True)])
-    qd_r = [a + b for a, b in zip(g, la.transpose_times_columns(cols, y), strict=True)]
+    _, _, qd_r = _reference_velocity(cfg, cols, v, g)
     J = jnp.stack([jnp.stack([c[a] for c in cols]) for a in range(cfg.m)])
     return Reference(jnp.stack(qd_r), jnp.stack(e_p), jnp.stack(e_phi), jnp.stack(g), J)
 

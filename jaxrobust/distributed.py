@@ -234,10 +234,17 @@ def refuse(ns: str, error: str, count: int, timeout_s: float = 30.0) -> None:
     """Process 0: tell every process that the run is refused, and wait (a little) until
     each has read it: process 0 hosts the service, which ends when it exits."""
     publish(f"{ns}/ready", {"error": error})
+    _await_each_then_leave(f"{ns}/ack", count, timeout_s)
+
+
+def _await_each_then_leave(prefix: str, count: int, timeout_s: float) -> None:
+    """Process 0: wait for key ``prefix/q`` of every other process ``q`` and then for
+    them to leave, all within ``timeout_s`` (a process that does not answer is not
+    waited for past it)."""
     t_end = time.monotonic() + timeout_s
     for q in range(1, count):
         try:
-            fetch(f"{ns}/ack/{q}", max(0.001, t_end - time.monotonic()), "", q, count)
+            fetch(f"{prefix}/{q}", max(0.001, t_end - time.monotonic()), "", q, count)
         except DistributedError:
             pass
     wait_left(count, max(0.0, t_end - time.monotonic()))
@@ -299,10 +306,4 @@ def wait_finished(ns: str, count: int, timeout_s: float = 30.0) -> None:
     """Process 0, every chunk on disk: let the other processes sign off and leave before
     it (and the coordination service with it) exits. A process that died after its
     last chunk is not waited for past ``timeout_s``."""
-    t_end = time.monotonic() + timeout_s
-    for q in range(1, count):
-        try:
-            fetch(f"{ns}/done/{q}", max(0.001, t_end - time.monotonic()), "", q, count)
-        except DistributedError:
-            pass
-    wait_left(count, max(0.0, t_end - time.monotonic()))
+    _await_each_then_leave(f"{ns}/done", count, timeout_s)
