@@ -140,6 +140,9 @@ def initial(q0, qd0=None, e_ref=None) -> Initial:
     return Initial(q0, qd0, e_ref)
 
 
+TRACE_MODES = ("none", "scalars", "vectors", "full")
+
+
 @dataclass(frozen=True)
 class RolloutConfig:
     """Static structure of a rollout (changing a field recompiles).
@@ -147,13 +150,15 @@ class RolloutConfig:
     ``dt`` s, ``duration`` s (rounded down to whole trace intervals),
     ``settle_time`` s (``T_s``: metrics "after the transient" use ``t >= T_s``),
     ``trace_every`` steps between stored trace points, ``traces``: ``"none"``,
-    ``"scalars"`` (norms only: the Monte Carlo envelopes) or ``"full"`` (vectors
-    too), ``control``: ``"continuous"`` or ``"zoh"``, ``saturate``: clip the applied
-    torque to ``+-plant.tau_max``, ``check_assumption``: measure (29) along the
-    trajectory, ``sigma_min``: the singularity threshold ``delta``, ``stop_on``:
-    status names that end (freeze) a rollout; ``checkpoint``: wrap each RK4 step
-    in ``jax.checkpoint``, so reverse-mode gradients store one state per step and
-    recompute the step's internals (memory bounded for long horizons).
+    ``"scalars"`` (norms only: the Monte Carlo envelopes), ``"vectors"`` (also
+    ``tau``, ``e_p_vec``, ``e_phi_vec``: the worst-sample figures) or ``"full"``
+    (also ``q``, ``qd`` and ``V``), ``control``: ``"continuous"`` or ``"zoh"``,
+    ``saturate``: clip the applied torque to ``+-plant.tau_max``,
+    ``check_assumption``: measure (29) along the trajectory, ``sigma_min``: the
+    singularity threshold ``delta``, ``stop_on``: status names that end (freeze) a
+    rollout; ``checkpoint``: wrap each RK4 step in ``jax.checkpoint``, so
+    reverse-mode gradients store one state per step and recompute the step's
+    internals (memory bounded for long horizons).
     """
 
     dt: float = 1e-3
@@ -175,8 +180,8 @@ class RolloutConfig:
             raise ValueError("duration must cover at least one trace interval (dt * trace_every)")
         if self.trace_every < 1:
             raise ValueError("trace_every must be >= 1")
-        if self.traces not in ("none", "scalars", "full"):
-            raise ValueError("traces must be 'none', 'scalars' or 'full'")
+        if self.traces not in TRACE_MODES:
+            raise ValueError(f"traces must be one of {TRACE_MODES}, got {self.traces!r}")
         if self.control not in ("continuous", "zoh"):
             raise ValueError("control must be 'continuous' or 'zoh'")
         for s in self.stop_on:
@@ -514,18 +519,27 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
             lambda a, b: jnp.where(running & jnp.isfinite(a), a, b), new_acc, acc)
         row = state.row
         if cfg.traces != "none":
-            # cost_*: the running integrals of the metrics' tracking_cost, tracking_cost_o
-            # and torque_cost over [0, t + dt] (the tuner's gradient-vs-horizon diagnostic).
-            new_row = dict(t=t, e_p=e_p_n, e_eps=e_eps_n, one_minus_eta=one_m_eta, z=z_n,
-                           r_q=la.safe_norm_seq(c1.r_q), e_N=e_N_n, tau_max=tau_abs,
-                           ratio29=ratio, cost_p=new_acc["cost_p"], cost_o=new_acc["cost_o"],
-                           cost_tau=new_acc["cost_tau"])
-            if cfg.traces == "full":
-                new_row.update(q=jnp.stack(q), qd=jnp.stack(qd), tau=jnp.stack(c1.tau),
-                               e_p_vec=jnp.stack(c1.e_p), e_phi_vec=jnp.stack(c1.e_phi),
-                               V=ctl.lyapunov(model, ctrl, jnp.stack(q), jnp.stack(c1.r_q),
-                                              jnp.stack(c1.e_p), jnp.stack(c1.e_phi)))
-            row = jax.tree_util.tree_map(lambda a, b: jnp.where(j_in == 0, a, b), new_row, row)
+            def trace_row(_):
+                # cost_*: the running integrals of the metrics' tracking_cost,
+                # tracking_cost_o and torque_cost over [0, t + dt] (the tuner's
+                # gradient-vs-horizon diagnostic).
+                r = dict(t=t, e_p=e_p_n, e_eps=e_eps_n, one_minus_eta=one_m_eta, z=z_n,
+                         r_q=la.safe_norm_seq(c1.r_q), e_N=e_N_n, tau_max=tau_abs,
+                         ratio29=ratio, cost_p=new_acc["cost_p"], cost_o=new_acc["cost_o"],
+                         cost_tau=new_acc["cost_tau"])
+                if cfg.traces in ("vectors", "full"):
+                    r.update(tau=jnp.stack(c1.tau), e_p_vec=jnp.stack(c1.e_p),
+                             e_phi_vec=jnp.stack(c1.e_phi))
+                if cfg.traces == "full":
+                    r.update(q=jnp.stack(q), qd=jnp.stack(qd),
+                             V=ctl.lyapunov(model, ctrl, jnp.stack(q), jnp.stack(c1.r_q),
+                                            jnp.stack(c1.e_p), jnp.stack(c1.e_phi)))
+                return r
+
+            # A trace row is computed at trace points only: the step index is not batched,
+            # so under ``vmap`` this stays a branch (the Lyapunov function's mass matrix of
+            # "full" traces costs nothing on the other steps).
+            row = jax.lax.cond(j_in == 0, trace_row, lambda _: row, None)
         first = state.first
         if noise is None:  # the control at t = 0 (z0, V0, phi0), from the first step
             first = jax.tree_util.tree_map(lambda a, b: jnp.where(k == 0, a, b),
@@ -574,10 +588,11 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
         row0 = dict(t=zero, e_p=zero, e_eps=zero, one_minus_eta=zero, z=zero, r_q=zero,
                     e_N=zero, tau_max=zero, ratio29=zero, cost_p=zero, cost_o=zero,
                     cost_tau=zero)
+        if cfg.traces in ("vectors", "full"):
+            row0.update(tau=jnp.zeros(n, dtype) + anchor, e_p_vec=jnp.zeros(3, dtype) + anchor,
+                        e_phi_vec=jnp.zeros(4, dtype) + anchor)
         if cfg.traces == "full":
-            row0.update(q=jnp.zeros(n, dtype) + anchor, qd=jnp.zeros(n, dtype) + anchor,
-                        tau=jnp.zeros(n, dtype) + anchor, e_p_vec=jnp.zeros(3, dtype) + anchor,
-                        e_phi_vec=jnp.zeros(4, dtype) + anchor, V=zero)
+            row0.update(q=jnp.zeros(n, dtype) + anchor, qd=jnp.zeros(n, dtype) + anchor, V=zero)
     state0 = State(q0, qd0, phi0, e_ref0, acc0, anchor.astype(jnp.int32),
                    jnp.asarray(jnp.inf, dtype) + anchor, first0, row0)
     state, (rows, sig, manip) = jax.lax.scan(outer, state0, jnp.arange(cfg.n_trace))

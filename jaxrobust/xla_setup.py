@@ -9,15 +9,17 @@ the user's own ``XLA_FLAGS`` already names is left as the user set it.
   splits each chunk over every local device with ``jax.shard_map``) would leave
   the other cores idle (measured: 1.9-2.1x the sample-steps/s on two cores,
   ``benchmarks/RESULTS.md``).
-* ``--xla_cpu_use_fusion_emitters=false``: XLA:CPU's older loop emitters compile
-  the closed loop 1.5-2x faster and run it as fast or faster.
+
+XLA:CPU's fusion emitters stay on (XLA's default). They used to be switched off here,
+when the array-style engine compiled 1.5-2x faster without them; on the
+structure-of-arrays engine they compile the Monte Carlo program about as fast and run
+it 1.5-2x faster per CPU second (``benchmarks/RESULTS.md``, session 5). A user's
+``--xla_cpu_use_fusion_emitters=...`` is honoured as any other flag.
 """
 
 from __future__ import annotations
 
 import os
-
-FAST_FLAG = "--xla_cpu_use_fusion_emitters=false"
 
 
 def cores() -> int:
@@ -37,8 +39,6 @@ def configure_host(devices: int | None = None, environ=None) -> str:
     extra = []
     if "xla_force_host_platform_device_count" not in flags:
         extra.append(f"--xla_force_host_platform_device_count={devices or cores()}")
-    if "xla_cpu_use_fusion_emitters" not in flags:
-        extra.append(FAST_FLAG)
     if extra:
         env["XLA_FLAGS"] = " ".join([flags, *extra]).strip()
     return env.get("XLA_FLAGS", "")
