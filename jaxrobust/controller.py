@@ -42,6 +42,7 @@ from jaxrobust import _linalg as la
 from jaxrobust import dynamics, kinematics, subtasks
 from jaxrobust import quaternion as quat
 from jaxrobust import trajectory as trajectory_mod
+from jaxrobust.config import PAPER
 from jaxrobust.robots.model import Robot
 
 TASKS = {"pose": 6, "position": 3}
@@ -64,16 +65,18 @@ class Gains:
 
 
 def paper_gains(n: int = 6, *, k: float = 0.0, weights=(0.5, 0.5), dtype=np.float64) -> Gains:
-    """The paper's (51): ``K_p = diag(18, 18, 20)``, ``K_o = diag(15, 17, 17)``,
-    ``K_q = diag(90, 450, 280, 28, 17, 12)``, ``rho = 8``, ``eps = 0.05``.
+    """The paper's (51) (:data:`jaxrobust.config.PAPER`): ``K_p = diag(18, 18, 20)``,
+    ``K_o = diag(15, 17, 17)``, ``K_q = diag(90, 450, 280, 28, 17, 12)``, ``rho = 8``,
+    ``eps = 0.05``.
 
     For another ``n`` the ``K_q`` list is cut or padded with its last value.
     """
-    kq = [90.0, 450.0, 280.0, 28.0, 17.0, 12.0]
+    g = PAPER["gains"]
+    kq = list(g["K_q"])
     kq = (kq + [kq[-1]] * n)[:n]
     a = lambda x: jnp.asarray(np.asarray(x, dtype))
-    return Gains(K_p=a([18.0, 18.0, 20.0]), K_o=a([15.0, 17.0, 17.0]), K_q=a(kq),
-                 rho=a([8.0, 0.0, 0.0]), eps=a(0.05), k=a(k), weights=a(weights))
+    return Gains(K_p=a(g["K_p"]), K_o=a(g["K_o"]), K_q=a(kq), rho=a(g["rho"]), eps=a(g["eps"]),
+                 k=a(k), weights=a(weights))
 
 
 @dataclass(frozen=True)

@@ -224,28 +224,55 @@ def plant_base(spec: Spec, model: Robot) -> Robot:
     )
 
 
+def mismatch(base: Robot, *, mass=1.0, inertia=1.0, friction=1.0, inertia_rotation=None,
+             friction_shape=None, armature=None, com_offset=None, payload_mass=None,
+             payload_com=None) -> Robot:
+    """A plant that differs from ``base``: the one place a mismatch is built (the
+    scenarios' deterministic ``[plant]`` and every Monte Carlo draw).
+
+    ``mass (n,)`` or scalar factor on the link masses; ``inertia`` factor (scalar or
+    ``(n, 1, 1)``) on the inertia tensors about the COM, each first rotated to
+    ``R I R^T`` by ``inertia_rotation (n, 3, 3)`` if given (a PD tensor stays PD);
+    ``friction`` factor on viscous, Coulomb (both signs) and the sigmoid's ``phi1``;
+    ``friction_shape = (f2, f3)`` factors on the sigmoid's ``phi2, phi3``; ``armature``
+    factor; ``com_offset (n, 3)`` m added to the COMs; ``payload_mass`` kg and
+    ``payload_com (3,)`` m replace the payload's. ``None`` leaves a field as it is."""
+    inertia_base = base.inertia if inertia_rotation is None else jnp.einsum(
+        "jab,jbc,jdc->jad", inertia_rotation, base.inertia, inertia_rotation)
+    changes = dict(
+        mass=base.mass * mass,
+        inertia=inertia * inertia_base,
+        viscous=base.viscous * friction,
+        coulomb_pos=base.coulomb_pos * friction,
+        coulomb_neg=base.coulomb_neg * friction,
+        sigmoid_phi1=base.sigmoid_phi1 * friction,
+    )
+    if com_offset is not None:
+        changes["com"] = base.com + com_offset
+    if armature is not None:
+        changes["armature"] = base.armature * armature
+    if friction_shape is not None:
+        changes["sigmoid_phi2"] = base.sigmoid_phi2 * friction_shape[0]
+        changes["sigmoid_phi3"] = base.sigmoid_phi3 * friction_shape[1]
+    if payload_mass is not None:
+        changes["payload_mass"] = payload_mass
+    if payload_com is not None:
+        changes["payload_com"] = payload_com
+    return base.replace(**changes)
+
+
 def apply(spec: Spec, v: dict, model: Robot, disturbance: ro.Disturbance, init: ro.Initial):
     """``(plant, disturbance, init)`` of one sample from its variates ``v``; the plant is
     :func:`plant_base` perturbed, ``model`` (nominal) places the perturbed start."""
     base = plant_base(spec, model)
     rot = jax.vmap(lambda a, t: _axis_rotation(a, t * INERTIA_TILT))(v["inertia_axis"],
                                                                       v["inertia_tilt"])
-    s = _factor(v["inertia"])[:, None, None]
-    inertia = s * jnp.einsum("jab,jbc,jdc->jad", rot, base.inertia, rot)
-    ff = _factor(v["friction"])
-    plant = base.replace(
-        mass=base.mass * _factor(v["mass"]),
-        com=base.com + COM_SCALE * v["com"],
-        inertia=inertia,
-        armature=base.armature * _factor(v["armature"]),
-        viscous=base.viscous * ff,
-        coulomb_pos=base.coulomb_pos * ff,
-        coulomb_neg=base.coulomb_neg * ff,
-        sigmoid_phi1=base.sigmoid_phi1 * ff,
-        sigmoid_phi2=base.sigmoid_phi2 * _factor(v["friction_shape"][:, 0]),
-        sigmoid_phi3=base.sigmoid_phi3 * _factor(v["friction_shape"][:, 1]),
-        payload_mass=base.payload_mass + spec.payload_max * v["payload"],
-    )
+    plant = mismatch(
+        base, mass=_factor(v["mass"]), inertia=_factor(v["inertia"])[:, None, None],
+        inertia_rotation=rot, friction=_factor(v["friction"]),
+        friction_shape=(_factor(v["friction_shape"][:, 0]), _factor(v["friction_shape"][:, 1])),
+        armature=_factor(v["armature"]), com_offset=COM_SCALE * v["com"],
+        payload_mass=base.payload_mass + spec.payload_max * v["payload"])
     dist = ro.Disturbance(
         amplitude=disturbance.amplitude * _factor(v["dist_amplitude"]),
         freq=disturbance.freq * _factor(v["dist_freq"]),

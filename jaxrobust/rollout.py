@@ -12,7 +12,8 @@ with ``jax.vmap`` at the call site.
   evaluates (28) at every RK4 stage; ``control="zoh"`` evaluates it once per
   step and holds it (digital control at rate ``1/dt``).
 * Plant: the *true* robot ``plant`` (may differ from the controller's ``model``),
-  its friction, the additive disturbance ``xi_d(t)`` of (5) (:class:`Disturbance`),
+  its friction, the additive disturbance ``xi_d(t)`` of (5)
+  (:class:`~jaxrobust.disturbance.Disturbance`),
   optional torque saturation at ``plant.tau_max`` and measurement noise on
   ``q, qd`` (one draw per step from the sample's PRNG key).
 * Failure is data: a non-finite state, a joint beyond its limit or ``sigma_min(J)
@@ -37,6 +38,14 @@ from jaxrobust import _linalg as la
 from jaxrobust import controller as ctl
 from jaxrobust import dynamics, kinematics
 from jaxrobust import quaternion as quat
+from jaxrobust.disturbance import (  # noqa: F401  (re-exported: ro.Disturbance, ...)
+    Disturbance,
+    Noise,
+    band_limited,
+    combine,
+    no_disturbance,
+    sinusoidal,
+)
 from jaxrobust.robots.model import Robot
 
 # Status bits.
@@ -47,78 +56,6 @@ TORQUE_LIMIT = 8  # informational: the commanded torque exceeded tau_max
 UNWINDING = 16  # informational: e_eta < 0 at some time (V_o's far side, PAPER_NOTES note 9)
 STATUS_BITS = {"nonfinite": NONFINITE, "joint_limit": JOINT_LIMIT, "singular": SINGULAR,
                "torque_limit": TORQUE_LIMIT, "unwinding": UNWINDING}
-
-
-@jax.tree_util.register_dataclass
-@dataclass(frozen=True)
-class Disturbance:
-    """``xi_d(t) = bias + sum_k amplitude[:, k] sin(freq[:, k] t + phase[:, k])`` ``(n,)`` N m.
-
-    Deterministic sinusoids and band-limited noise are both sums of sinusoids:
-    :func:`band_limited` draws random frequencies and phases from a PRNG key
-    (a random-phase multisine), which is smooth, bounded by ``sum |amplitude|``,
-    and can be evaluated at every RK4 stage.
-    """
-
-    amplitude: jax.Array  # (n, K) N m
-    freq: jax.Array  # (n, K) rad/s
-    phase: jax.Array  # (n, K) rad
-    bias: jax.Array  # (n,) N m
-
-    def __call__(self, t):
-        return self.bias + jnp.sum(self.amplitude * jnp.sin(self.freq * t + self.phase), axis=-1)
-
-    def bound(self):
-        """``sup_t ||xi_d(t)||_inf`` bound per joint ``(n,)``."""
-        return jnp.abs(self.bias) + jnp.sum(jnp.abs(self.amplitude), axis=-1)
-
-
-def no_disturbance(n: int, dtype=np.float64) -> Disturbance:
-    z = jnp.zeros((n, 1), dtype)
-    return Disturbance(z, z, z, jnp.zeros(n, dtype))
-
-
-def sinusoidal(amplitude, freq, phase=None, bias=None) -> Disturbance:
-    """One sinusoid per joint: ``amplitude, freq, phase`` each ``(n,)``."""
-    amplitude = jnp.asarray(amplitude)
-    n = amplitude.shape[0]
-    phase = jnp.zeros(n, amplitude.dtype) if phase is None else jnp.asarray(phase)
-    bias = jnp.zeros(n, amplitude.dtype) if bias is None else jnp.asarray(bias)
-    return Disturbance(amplitude[:, None], jnp.asarray(freq)[:, None], phase[:, None], bias)
-
-
-def band_limited(key, rms, f_max, n_components: int = 16, dtype=np.float64) -> Disturbance:
-    """Band-limited noise ``(n,)`` joints as a random-phase multisine.
-
-    ``rms (n,)`` N m per joint, frequencies uniform in ``(0, f_max]`` Hz,
-    ``n_components`` equal-amplitude sinusoids (amplitude ``rms sqrt(2 / K)``).
-    """
-    rms = jnp.asarray(rms, dtype)
-    n = rms.shape[0]
-    kf, kp = jax.random.split(key)
-    freq = 2 * jnp.pi * f_max * jax.random.uniform(kf, (n, n_components), dtype, 1e-3, 1.0)
-    phase = jax.random.uniform(kp, (n, n_components), dtype, 0.0, 2 * jnp.pi)
-    amp = jnp.broadcast_to(rms[:, None] * jnp.sqrt(2.0 / n_components), (n, n_components))
-    return Disturbance(amp, freq, phase, jnp.zeros(n, dtype))
-
-
-def combine(*ds: Disturbance) -> Disturbance:
-    """Sum of disturbances (components concatenated)."""
-    return Disturbance(
-        jnp.concatenate([d.amplitude for d in ds], axis=1),
-        jnp.concatenate([d.freq for d in ds], axis=1),
-        jnp.concatenate([d.phase for d in ds], axis=1),
-        sum(d.bias for d in ds),
-    )
-
-
-@jax.tree_util.register_dataclass
-@dataclass(frozen=True)
-class Noise:
-    """Measurement noise standard deviations: ``q (n,)`` rad, ``qd (n,)`` rad/s."""
-
-    q: jax.Array
-    qd: jax.Array
 
 
 class Initial(NamedTuple):

@@ -14,7 +14,8 @@ Shipped:
 * :class:`RampedSinusoid`, which contains the paper's (49)-(50):
   ``p_d = c + A sin(w t) (1 - exp(-k t^3))``,
   ``omega_d = (a_cos cos(w t) + a_sin sin(w t)) (1 - exp(-k t^3))``.
-  :func:`paper` returns it with the paper's numbers: ``c = (0.17, -0.62, 0.014)``,
+  :func:`paper` returns it with the paper's numbers (:data:`jaxrobust.config.PAPER`):
+  ``c = (0.17, -0.62, 0.014)``,
   ``A = (0.1, 0.1, 0)``, ``w = 0.5``, ``k = 0.1``, ``a_cos = 0.02 (1, 1, 1)``,
   ``a_sin = 0.01 (1, 1, 1)`` (``t deg`` read as ``t^3``, PAPER_NOTES note 5), and
   ``phi_d(0) = [-0.5, 0.5, 0.5, 0.5]`` read through the paper's (7) (note 8),
@@ -33,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxrobust import quaternion as quat
+from jaxrobust.config import PAPER
 
 
 @jax.tree_util.register_dataclass
@@ -113,19 +115,31 @@ def angular_acceleration(traj, t):
     return jax.jvp(traj.angular_velocity, (t,), (jnp.ones_like(t),))
 
 
-PAPER_PHI_D0 = np.array([-0.5, 0.5, 0.5, 0.5])
+PAPER_PHI_D0 = np.asarray(PAPER["trajectory"]["phi_d0"])
+
+
+def standard_quaternion(phi, convention: str = "standard") -> np.ndarray:
+    """``phi (4,)`` ``[w, x, y, z]`` normalised, read in the standard convention:
+    ``convention="paper"`` reads it through the paper's (7), ``R_paper(phi) =
+    R(conj(phi))`` (PAPER_NOTES note 8), so its vector part changes sign."""
+    phi = np.asarray(phi, np.float64)
+    phi = phi / np.linalg.norm(phi)
+    if convention == "paper":
+        phi = phi * np.array([1.0, -1.0, -1.0, -1.0])
+    return phi
+
+
+def from_table(tc: dict, dtype=np.float64) -> RampedSinusoid:
+    """The ``[trajectory]`` table of a scenario (:data:`jaxrobust.config.SCHEMA`; ``center``
+    and ``phi_d0`` given) as a :class:`RampedSinusoid`."""
+    a = lambda x: jnp.asarray(x, dtype)
+    return RampedSinusoid(
+        center=a(tc["center"]), amplitude=a(tc["amplitude"]), freq=a(tc["freq"]),
+        ramp_rate=a(tc["ramp_rate"]), w_cos=a(tc["w_cos"]), w_sin=a(tc["w_sin"]),
+        phi_d0=a(standard_quaternion(tc["phi_d0"], tc["phi_d0_convention"])))
 
 
 def paper(dtype=np.float64) -> RampedSinusoid:
-    """The paper's Section VII trajectory (49)-(50) with ``phi_d(0)`` read through (7)."""
-    phi0 = np.asarray(PAPER_PHI_D0, dtype)
-    phi0_std = phi0 * np.array([1, -1, -1, -1], dtype)  # R_paper(phi) = R(conj(phi))
-    return RampedSinusoid(
-        center=jnp.asarray([0.17, -0.62, 0.014], dtype),
-        amplitude=jnp.asarray([0.1, 0.1, 0.0], dtype),
-        freq=jnp.asarray(0.5, dtype),
-        ramp_rate=jnp.asarray(0.1, dtype),
-        w_cos=jnp.asarray([0.02, 0.02, 0.02], dtype),
-        w_sin=jnp.asarray([0.01, 0.01, 0.01], dtype),
-        phi_d0=jnp.asarray(phi0_std, dtype),
-    )
+    """The paper's Section VII trajectory (49)-(50) with ``phi_d(0)`` read through (7):
+    the defaults of :data:`jaxrobust.config.PAPER`."""
+    return from_table(PAPER["trajectory"], dtype)

@@ -19,8 +19,9 @@ from conftest import assert_close
 from jaxrobust import cli, kinematics, robots
 from jaxrobust import quaternion as quat
 from jaxrobust import scenario as S
+from jaxrobust.config import PAPER
 
-PAPER_Q0_DEG = np.array([-61.2, 45.0, -174.6, 109.4, -68.2, -43.4])  # PAPER_NOTES note 8
+PAPER_Q0_DEG = np.asarray(PAPER["initial"]["q_guess"])  # PAPER_NOTES note 8
 
 # (overrides, the field the message must name, another word it must contain)
 BAD = [

@@ -163,11 +163,7 @@ def make_robot(
 
     inertia = np.asarray(inertia, dtype)
     if inertia.shape == (n, 6):
-        xx, yy, zz, xy, yz, xz = inertia.T
-        inertia = np.stack(
-            [np.stack([xx, xy, xz], -1), np.stack([xy, yy, yz], -1), np.stack([xz, yz, zz], -1)],
-            -2,
-        )
+        inertia = inertia_matrix(inertia, dtype=dtype)
     if inertia.shape != (n, 3, 3):
         raise ValueError(f"inertia must have shape ({n}, 3, 3) or ({n}, 6), got {inertia.shape}")
     if not np.allclose(inertia, np.swapaxes(inertia, -1, -2)):
@@ -220,21 +216,41 @@ def make_robot(
     return jax.tree_util.tree_map(jnp.asarray, robot)
 
 
+RTB_INERTIA_ORDER = ("xx", "yy", "zz", "xy", "yz", "xz")  # Robotics Toolbox's six elements
+
+
+def inertia_matrix(elements, order=RTB_INERTIA_ORDER, dtype=np.float64) -> np.ndarray:
+    """Symmetric inertia tensors ``(..., 3, 3)`` from their six elements ``(..., 6)`` given in
+    ``order`` (names ``"xx"``, ``"yy"``, ``"zz"``, ``"xy"``, ``"yz"``, ``"xz"``; default
+    Robotics Toolbox's ``[Ixx, Iyy, Izz, Ixy, Iyz, Ixz]``), NumPy."""
+    six = np.asarray(elements, dtype)
+    e = dict(zip(order, np.moveaxis(six, -1, 0), strict=True))
+    return np.stack([np.stack([e["xx"], e["xy"], e["xz"]], -1),
+                     np.stack([e["xy"], e["yy"], e["yz"]], -1),
+                     np.stack([e["xz"], e["yz"], e["zz"]], -1)], -2)
+
+
+def merge_bodies(m1, c1, I1, m2, c2, I2, xp=jnp):
+    """Two rigid bodies (mass kg, COM ``(3,)`` m, inertia ``(3, 3)`` kg m^2 about the COM,
+    all in one frame) as one: ``(m, c, I)`` by the parallel-axis theorem. ``xp``: the
+    array namespace (``jax.numpy`` inside programs, ``numpy`` to build a robot's data)."""
+    m = m1 + m2
+    c = (m1 * c1 + m2 * c2) / xp.where(m > 0, m, 1.0)
+
+    def shift(mass, r):  # inertia of a point mass at r about the origin
+        return mass * (xp.dot(r, r) * xp.eye(3, dtype=r.dtype) - xp.outer(r, r))
+
+    return m, c, I1 + shift(m1, c1 - c) + I2 + shift(m2, c2 - c)
+
+
 def link_inertials(robot: Robot):
     """Per-link ``(mass (n,), com (n, 3), inertia (n, 3, 3))`` with the payload merged
     into the last link (parallel-axis theorem, last link's frame)."""
-    m_l, c_l, I_l = robot.mass[-1], robot.com[-1], robot.inertia[-1]
-    m_p = robot.payload_mass
     # The payload's COM and inertia, from the flange frame into the last link frame.
     c_p = robot.tool_R @ robot.payload_com + robot.tool_p
     I_p = robot.tool_R @ robot.payload_inertia @ robot.tool_R.T
-    m = m_l + m_p
-    c = (m_l * c_l + m_p * c_p) / jnp.where(m > 0, m, 1.0)
-
-    def shift(mass, r):  # inertia of a point mass at r about the origin
-        return mass * (jnp.dot(r, r) * jnp.eye(3, dtype=r.dtype) - jnp.outer(r, r))
-
-    I = I_l + shift(m_l, c_l - c) + I_p + shift(m_p, c_p - c)
+    m, c, I = merge_bodies(robot.mass[-1], robot.com[-1], robot.inertia[-1],
+                           robot.payload_mass, c_p, I_p)
     # jnp.asarray: the leaves may be NumPy arrays (a Robot built or edited by hand).
     mass = jnp.asarray(robot.mass).at[-1].set(m)
     com = jnp.asarray(robot.com).at[-1].set(c)

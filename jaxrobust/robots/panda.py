@@ -97,7 +97,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from jaxrobust.robots.model import Robot, make_robot
+from jaxrobust.robots.model import Robot, inertia_matrix, make_robot, merge_bodies
 
 G0 = 9.80665  # m/s^2
 
@@ -147,22 +147,8 @@ HAND_COM = np.array([-0.01, 0.0, 0.03])  # m, hand frame
 HAND_INERTIA = np.diag([0.001, 0.0025, 0.0017])  # kg m^2 about the COM, hand frame
 
 
-def _inertia_tensor(row):
-    xx, xy, xz, yy, yz, zz = row
-    return [[xx, xy, xz], [xy, yy, yz], [xz, yz, zz]]
-
-
-def _merge(m1, c1, I1, m2, c2, I2):
-    """Two rigid bodies (mass, COM, inertia about the COM) in one frame as one body."""
-    m = m1 + m2
-    if m == 0:
-        return 0.0, np.zeros(3), np.zeros((3, 3))
-    c = (m1 * c1 + m2 * c2) / m
-
-    def shift(mass, r):
-        return mass * (r @ r * np.eye(3) - np.outer(r, r))
-
-    return m, c, I1 + shift(m1, c1 - c) + I2 + shift(m2, c2 - c)
+# _IL rows are [Ixx, Ixy, Ixz, Iyy, Iyz, Izz] (Gaz et al.'s order).
+_IL_ORDER = ("xx", "xy", "xz", "yy", "yz", "zz")
 
 
 def panda(
@@ -200,8 +186,8 @@ def panda(
         tool_R = HAND_R
         # The hand frame and the TCP frame are parallel: only the origin moves.
         hand_com = HAND_COM - np.array([0.0, 0.0, HAND_TCP_D])
-        payload_mass, payload_com, payload_inertia = _merge(
-            HAND_MASS, hand_com, HAND_INERTIA, payload_mass, payload_com, payload_inertia
+        payload_mass, payload_com, payload_inertia = merge_bodies(
+            HAND_MASS, hand_com, HAND_INERTIA, payload_mass, payload_com, payload_inertia, xp=np
         )
     on = 1.0 if friction else 0.0
     return make_robot(
@@ -210,7 +196,7 @@ def panda(
         d=_D,
         mass=_MASS,
         com=_COM,
-        inertia=[_inertia_tensor(row) for row in _IL],
+        inertia=inertia_matrix(_IL, order=_IL_ORDER),
         armature=armature,
         sigmoid_phi1=on * np.asarray(_PHI1),
         sigmoid_phi2=_PHI2,

@@ -69,7 +69,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from jaxrobust.robots.model import Robot, make_robot
+from jaxrobust.config import PAPER
+from jaxrobust.robots.model import Robot, inertia_matrix, make_robot
 
 DEG = np.pi / 180.0
 PEDESTAL_RTB = 26.45 * 0.0254  # 0.67183 m
@@ -78,7 +79,7 @@ QZ = np.zeros(6)
 QR = np.array([0.0, np.pi / 2, -np.pi / 2, 0.0, 0.0, 0.0])
 QS = np.array([0.0, 0.0, -np.pi / 2, 0.0, 0.0, 0.0])
 QN = np.array([0.0, np.pi / 4, -np.pi, 0.0, np.pi / 4, 0.0])
-Q_PAPER = np.array([-61.2, 45.0, -174.6, 109.4, -68.2, -43.4]) * DEG
+Q_PAPER = np.asarray(PAPER["initial"]["q_guess"]) * DEG  # the one definition: jaxrobust.config
 
 _A = [0.0, 0.4318, 0.0203, 0.0, 0.0, 0.0]
 _ALPHA = [np.pi / 2, 0.0, -np.pi / 2, np.pi / 2, -np.pi / 2, 0.0]
@@ -145,13 +146,6 @@ AKB_SDH_D = np.array([0.0, 0.0, 0.2435 - 0.0934, 0.4331, 0.0, 0.0])
 INERTIAL_SETS = ("consensus", "akb")
 
 
-def _sym(six):
-    """``(n, 6)`` ``[Ixx, Iyy, Izz, Ixy, Iyz, Ixz]`` -> ``(n, 3, 3)``."""
-    xx, yy, zz, xy, yz, xz = np.asarray(six, np.float64).T
-    return np.stack([np.stack([xx, xy, xz], -1), np.stack([xy, yy, yz], -1),
-                     np.stack([xz, yz, zz], -1)], -2)
-
-
 def _chain(convention, a, alpha, d, q):
     """Homogeneous link frames ``(n, 4, 4)`` of a DH chain at ``q`` (NumPy)."""
     def rz(t):
@@ -199,7 +193,7 @@ def akb_inertials(*, armature: bool = True) -> dict:
     # them, so zero products of inertia stay exactly zero.
     R = np.round(R, 12)
     com = np.einsum("iab,ib->ia", R, np.asarray(_AKB_COM)) + p
-    inertia = np.einsum("iab,ibc,idc->iad", R, _sym(_AKB_INERTIA), R)
+    inertia = np.einsum("iab,ibc,idc->iad", R, inertia_matrix(_AKB_INERTIA), R)
     G = np.abs(np.asarray(_G))
     arm = np.asarray(_AKB_JM) * G**2 if armature else np.zeros(6)
     return dict(mass=np.array(_AKB_MASS), com=com, inertia=inertia, armature=arm)
