@@ -1,13 +1,18 @@
-"""Closed-loop throughput of the paper's PUMA scenario: sample-steps per second.
+"""Throughput of the Monte Carlo program itself: sample-steps per second by batch, dtype,
+control law, horizon and device count.
 
-One *sample-step* is one RK4 step of plant + controller for one sample, i.e.
-``jaxrobust.rollout.rollout`` under ``jax.jit(jax.vmap(...))``. Each sample is
-the scenario's perturbed plant with its link masses scaled by ``1 + x_i``,
-``x_i ~ U(-0.1, 0.1)``, and its start moved by ``0.01 x`` rad; the scenario's
-arrays (model, gains, trajectory, disturbance, start) are traced arguments, as
-in the Monte Carlo, so nothing is constant-folded. The program is lowered and
-compiled first (both timed), then run with ``block_until_ready``, best of a
-few. ``traces="none"``, ``dt = 1 ms``.
+One *sample-step* is one RK4 step of plant + controller for one sample. The program
+timed is the one ``jaxrobust montecarlo`` runs: :func:`jaxrobust.montecarlo.batch_function`
+(``shard_map`` of ``vmap`` of the sample function over the local devices) of the
+PUMA paper scenario at ``dt = 1 ms`` under the command's default perturbation
+(20 %, :func:`jaxrobust.montecarlo.command_spec`): each sample draws its plant,
+runs the rollout with scalar traces at about 200 points and evaluates ``M(q)`` at
+65 configurations for Theorem 1's ``m1, m2``. The scenario's arrays are traced
+arguments, so nothing is constant-folded. The program is lowered and compiled
+first (both timed), then run with ``block_until_ready``, best of a few. What this
+adds to ``mc_rate.py`` (the command end to end, with its start-up and report):
+batch and horizon growth, float32 and zero-order-hold rows, XLA's FLOP count,
+peak memory, and ``--ab REV``, a same-run comparison with another revision.
 
 In the same run:
 
@@ -16,8 +21,7 @@ In the same run:
 * XLA's FLOP count per sample-step (``compiled.cost_analysis()``) against the
   CPU's float64 matmul rate;
 * growth with batch and with horizon, and peak memory (RSS) of a chunked run
-  of 100,000 samples x 20 s, measured on a smaller run in a subprocess and
-  scaled (the rollout carries constant memory per sample);
+  measured in a subprocess (the rollout carries constant memory per sample);
 * optionally ``--compare-rev REV``: the same measurements for the package at
   another git revision (``git archive`` into a temporary folder), so "before"
   and "after" share a run and its load.
@@ -55,43 +59,25 @@ TUNED_FLAGS = "--xla_cpu_use_fusion_emitters=false"
 # ---- Worker (one subprocess per configuration) -------------------------------------------
 
 
-def _scenario(dtype_name):
+def _program(case, batch, n_devices):
+    """The Monte Carlo batch program ``jaxrobust montecarlo`` runs
+    (:func:`jaxrobust.montecarlo.batch_function`) for ``case``: its inputs (sample
+    indices sharded over the devices, the scenario's arrays) and the rollout config."""
     import jax
     import jax.numpy as jnp
     import numpy as np
 
-    from jaxrobust import scenario
+    from jaxrobust import montecarlo, scenario
 
-    dtype = {"float64": np.float64, "float32": np.float32}[dtype_name]
-    scn = scenario.load(dtype=dtype)
-    arrays = dict(plant=scn.plant, model=scn.model, gains=scn.gains, traj=scn.trajectory,
-                  disturbance=scn.disturbance, init=scn.init)
-    return scn, jax.tree_util.tree_map(jnp.asarray, arrays)
-
-
-def _sample_fn(scn, rcfg):
-    from jaxrobust import rollout as ro
-
-    def one(x, a):
-        plant = a["plant"].replace(mass=a["plant"].mass * (1 + x))
-        init = a["init"]._replace(q=a["init"].q + 0.01 * x)
-        return ro.rollout(plant, a["model"], a["gains"], a["traj"], a["disturbance"], init,
-                          rcfg, scn.controller)
-
-    return one
-
-
-def _batched(one, n_devices):
-    import jax
-    import numpy as np
-
-    f = jax.vmap(one, in_axes=(0, None))
-    if n_devices > 1:
-        from jax.sharding import Mesh, NamedSharding, PartitionSpec
-        mesh = Mesh(np.asarray(jax.devices()[:n_devices]), ("b",))
-        return jax.jit(f, in_shardings=(NamedSharding(mesh, PartitionSpec("b")),
-                                        NamedSharding(mesh, PartitionSpec()))), mesh
-    return jax.jit(f), None
+    dtype = {"float64": np.float64, "float32": np.float32}[case["dtype"]]
+    dt = 1e-3
+    scn = scenario.load(dtype=dtype, overrides={"simulation": {
+        "duration": case["steps"] * dt, "dt": dt, "control": case["control"]}})
+    spec = montecarlo.command_spec(scn, 0.2)
+    devices = jax.local_devices()[:n_devices if batch % n_devices == 0 else 1]
+    f, sharding = montecarlo.batch_function(scn, spec, 0, devices)
+    idx = jax.device_put(jnp.arange(batch, dtype=jnp.int32), sharding)
+    return f, idx, montecarlo.scenario_arrays(scn), montecarlo.mc_rollout_config(scn)
 
 
 def _flops(compiled):
@@ -103,17 +89,10 @@ def _flops(compiled):
 def measure_case(case, repeats, n_devices):
     """Compile and time one (batch, dtype, control, steps) case."""
     import jax
-    import jax.numpy as jnp
     import numpy as np
 
-    B, steps = case["batch"], case["steps"]
-    scn, arrays = _scenario(case["dtype"])
-    dt = 1e-3
-    rcfg = scn.with_rollout(traces="none", duration=steps * dt, dt=dt, trace_every=10,
-                            control=case["control"]).rollout
-    f, _ = _batched(_sample_fn(scn, rcfg), n_devices if B % n_devices == 0 else 1)
-    x = jnp.asarray(np.random.default_rng(0).uniform(-0.1, 0.1, (B, scn.model.dof)),
-                    scn.init.q.dtype)
+    B = case["batch"]
+    f, x, arrays, rcfg = _program(case, B, n_devices)
     c0 = time.process_time()
     t0 = time.perf_counter()
     lowered = f.lower(x, arrays)
@@ -128,7 +107,7 @@ def measure_case(case, repeats, n_devices):
         t = time.perf_counter()
         res = jax.block_until_ready(compiled(x, arrays))
         runs.append(time.perf_counter() - t)
-    status = np.asarray(res.status)
+    status = np.asarray(res["status"])
     best = min(runs)
     return dict(case, lower_s=t1 - t0, compile_s=t2 - t1, lower_cpu_s=c1 - c0,
                 compile_cpu_s=c2 - c1, runs_s=runs, best_s=best,
@@ -158,16 +137,11 @@ def flops_per_step(case):
     only in the number of steps (so setup and loop bookkeeping cancel), over the steps and
     the batch. HloCostAnalysis counts a while loop's body once, so the counts are taken
     with the step loop of each program fully known: ``k`` and ``2k`` steps, one trace point."""
-    import jax.numpy as jnp
 
-    scn, arrays = _scenario(case["dtype"])
     B = case["batch"]
-    x = jnp.zeros((B, scn.model.dof), scn.init.q.dtype)
     counts = {}
     for steps in (10, 20):
-        rcfg = scn.with_rollout(traces="none", duration=steps * 1e-3, dt=1e-3,
-                                trace_every=steps, control=case["control"]).rollout
-        f, _ = _batched(_sample_fn(scn, rcfg), 1)
+        f, x, arrays, _ = _program(dict(case, steps=steps), B, 1)
         counts[steps] = _flops(f.lower(x, arrays).compile())
     per_program = counts[10]
     if counts[20] != counts[10]:
@@ -184,26 +158,20 @@ def memory_run(spec):
     """Peak RSS of a chunked run: ``chunks`` chunks of ``chunk`` samples x ``steps`` steps,
     keeping every chunk's metrics on the host, as a 100,000-sample study would."""
     import jax
-    import jax.numpy as jnp
     import numpy as np
 
-    scn, arrays = _scenario("float64")
-    rcfg = scn.with_rollout(traces="none", duration=spec["steps"] * 1e-3, dt=1e-3,
-                            trace_every=10).rollout
-    f, _ = _batched(_sample_fn(scn, rcfg), spec.get("devices", 1))
-    rng = np.random.default_rng(0)
     chunk = spec["chunk"]
-    x0 = jnp.zeros((chunk, scn.model.dof))
-    compiled = f.lower(x0, arrays).compile()
+    case = dict(dtype="float64", control="continuous", steps=spec["steps"])
+    f, x, arrays, rcfg = _program(case, chunk, spec.get("devices", 1))
+    compiled = f.lower(x, arrays).compile()
     rss_compiled = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
     kept = []
     t0 = time.perf_counter()
     for _ in range(spec["chunks"]):
-        x = jnp.asarray(rng.uniform(-0.1, 0.1, (chunk, scn.model.dof)))
         res = jax.block_until_ready(compiled(x, arrays))
-        kept.append(jax.tree_util.tree_map(np.asarray, res.metrics))
+        kept.append({k: np.asarray(v) for k, v in res.items() if k.startswith("m_")})
     el = time.perf_counter() - t0
-    per_sample_bytes = sum(np.asarray(v).itemsize for v in kept[0]) + 4  # metrics + status
+    per_sample_bytes = sum(v.itemsize for v in kept[0].values()) + 4  # metrics + status
     return dict(spec=spec, rss_after_compile_bytes=rss_compiled,
                 peak_rss_bytes=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
                 result_bytes_per_sample=per_sample_bytes, run_s=el,
@@ -492,8 +460,9 @@ def render(rep):
              f"jax {m['jax']}; load average at start {m['load_average'][0]:.1f}, at end "
              f"{m['load_average_end'][0]:.1f} (shared machine: numbers are noisy, compare "
              f"rows of one run only). Run {rep['started']}{' (--quick)' if rep['quick'] else ''}.",
-             "", "PUMA paper scenario, perturbed plant per sample, `dt = 1 ms`, `traces=\"none\"`; "
-             "sample-steps/s = batch x steps / best run time; compile = `lower().compile()`.", ""]
+             "", "The Monte Carlo program (`montecarlo.batch_function`), PUMA paper scenario, "
+             "20 % perturbation, `dt = 1 ms`; sample-steps/s = batch x steps / best run time; "
+             "compile = `lower().compile()`.", ""]
     rows = []
     for label, rs in rep["jax"].items():
         for r in rs:
@@ -504,7 +473,7 @@ def render(rep):
                                "sample-steps/s", "compile s", "steps", "ok"]))
     lines.append("")
     lines.append(f"Tuned flags: `{rep['tuned_flags']}`; 2 devices: "
-                 "`--xla_force_host_platform_device_count=2`, batch sharded.")
+                 "`--xla_force_host_platform_device_count=2`, batch split by `shard_map`.")
     if "peers" in rep:
         lines += ["", "Peers (one sample, Python loop, same RK4 closed loop):", ""]
         prow = []

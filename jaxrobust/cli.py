@@ -1,16 +1,18 @@
 """``jaxrobust`` command line: simulate, selfmotion, montecarlo (and merge), tune,
 worstcase.
 
-The CLI holds no numerics: it parses arguments, builds a scenario (all input
-validated there, before anything compiles), calls the library and writes
-files. A bad input prints ``error: <field and allowed range>`` and exits 2,
-without a traceback. Float64 is switched on here (the library never does).
+The CLI holds no numerics: it parses arguments, checks them (:func:`check_args`,
+one table of every flag's range, and the memory a run needs,
+:mod:`jaxrobust.budget`), resolves the scenario (:mod:`jaxrobust.config`), all
+before anything compiles, then builds it, calls the library and has
+:mod:`jaxrobust.report` write the files. A bad input prints ``error: <field and
+allowed range>`` and exits 2, without a traceback. Float64 is switched on here
+(the library never does).
 """
 
 from __future__ import annotations
 
 import argparse
-import copy
 import sys
 from pathlib import Path
 
@@ -130,60 +132,152 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+
+# ---- Argument checks (every command, before anything compiles) ----------------------------
+
+_INT_GE1 = (lambda v: v >= 1, "an integer >= 1")
+# flag attribute -> (allowed(value), allowed range as the message states it)
+CHECKS = {
+    "samples": _INT_GE1,
+    "chunk": _INT_GE1,
+    "iterations": _INT_GE1,
+    "batch": _INT_GE1,
+    "uncertainty": (lambda v: 0 <= v < 1, "0 <= u < 1"),
+    "seed": (lambda v: v >= 0, "an integer >= 0"),
+    "spec_p": (lambda v: v > 0, "> 0 m"),
+    "wait_timeout": (lambda v: v > 0, "> 0 s"),
+    "lr": (lambda v: v > 0, "a number > 0"),
+}
+
+
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def check_out(out) -> None:
+    """``--out`` must be a folder: new, or an existing directory (never a file, nor
+    below one)."""
+    path = Path(out)
+    for p in (path, *path.parents):
+        if p.exists():
+            if not p.is_dir():
+                what = "is an existing file" if p == path else f"lies below the file {str(p)!r}"
+                raise _config_error(f"--out = {str(out)!r} {what}; expected a folder (new or "
+                                    "an existing directory)")
+            return
+
+
+def check_args(args) -> None:
+    """The one argument checker: every flag of :data:`CHECKS` the command has, and
+    ``--out``. A value out of range is a ``ConfigError`` naming the flag."""
+    import math
+    for name, (ok, allowed) in CHECKS.items():
+        val = getattr(args, name, None)
+        if val is None:
+            continue
+        if (isinstance(val, float) and not math.isfinite(val)) or not ok(val):
+            raise _config_error(f"{_flag(name)} = {val} is not allowed; expected {allowed}")
+    if getattr(args, "out", None) is not None:
+        check_out(args.out)
+
+
+def _config_error(msg):
+    from jaxrobust.config import ConfigError
+    return ConfigError(msg)
+
+
+def _itemsize(args) -> int:
+    return 4 if getattr(args, "float32", False) else 8
+
+
+def check_memory(args, conf: dict, *, traces: str, trace_every: int, batch: int,
+                 what: str, reverse: bool = False) -> None:
+    """Refuse a run whose memory (:func:`jaxrobust.budget.rollout_bytes`) cannot fit."""
+    from jaxrobust import budget
+    from jaxrobust.config import DOF
+    sim = conf["simulation"]
+    est = budget.rollout_bytes(n=DOF[conf["robot"]["name"]],
+                               n_steps=int(round(sim["duration"] / sim["dt"])),
+                               trace_every=trace_every, traces=traces, batch=batch,
+                               itemsize=_itemsize(args), reverse=reverse)
+    budget.check(sim, est, what=what, itemsize=_itemsize(args))
+
+
+def _mc_trace_every(conf) -> int:
+    from jaxrobust.montecarlo import trace_every
+    return trace_every(conf["simulation"]["duration"], conf["simulation"]["dt"])
+
+
+# ---- Scenarios -----------------------------------------------------------------------------
+
+
 def _gains_table(args) -> dict | None:
     if not args.gains:
         return None
-    from jaxrobust import scenario as S
-    g = S.load_toml(args.gains)
+    from jaxrobust import config
+    g = config.load_toml(args.gains)
     unknown = set(g) - {"gains"}
     if unknown:
-        raise S.ConfigError(f"{args.gains}: a gains file holds only a [gains] table, "
-                            f"found {sorted(unknown)}")
+        raise config.ConfigError(f"{args.gains}: a gains file holds only a [gains] table, "
+                                 f"found {sorted(unknown)}")
     return g.get("gains", {})
 
 
-def _overrides(args, gains: dict | None = None) -> dict:
+def _overrides(duration, dt, gains: dict | None) -> dict:
     o: dict = {}
-    gains = _gains_table(args) if gains is None else gains
     if gains is not None:
         o["gains"] = gains
     sim = {}
-    if args.duration is not None:
-        sim["duration"] = args.duration
-    if args.dt is not None:
-        sim["dt"] = args.dt
+    if duration is not None:
+        sim["duration"] = duration
+    if dt is not None:
+        sim["dt"] = dt
     if sim:
         o["simulation"] = sim
     return o
 
 
-def _scenario(args, extra: dict | None = None):
+def _resolve(args, extra: dict | None = None, table: dict | None = None,
+             gains: dict | None = None) -> dict:
+    """The resolved configuration of the command's ``--config`` (or its contents
+    ``table``), ``--gains``, ``--duration``, ``--dt`` and ``extra`` (no JAX)."""
+    from jaxrobust import config
+    o = _overrides(args.duration, args.dt, _gains_table(args) if gains is None else gains)
+    for sec, vals in (extra or {}).items():
+        o.setdefault(sec, {}).update(vals)
+    if table is None and args.config:
+        table = config.load_toml(args.config)
+    return config.compose(table, o, robot=args.robot)
+
+
+def _build(args, conf: dict):
     import numpy as np
 
     from jaxrobust import scenario as S
-    o = _overrides(args)
-    for sec, vals in (extra or {}).items():
-        o.setdefault(sec, {}).update(vals)
-    return S.load(args.config, robot=args.robot, overrides=o,
-                  dtype=np.float32 if args.float32 else np.float64)
+    return S.build(conf, dtype=np.float32 if getattr(args, "float32", False) else np.float64)
+
+
+def _spec(scn, uncertainty, plant_set=None):
+    from jaxrobust import montecarlo
+    return montecarlo.command_spec(scn, uncertainty, plant_set)
+
+
+# ---- Commands ------------------------------------------------------------------------------
 
 
 def cmd_simulate(args) -> int:
-    from jaxrobust import io, plots
+    from jaxrobust import report
     from jaxrobust.simulate import simulate
-    scn = _scenario(args)
+    check_args(args)
+    conf = _resolve(args)
+    check_memory(args, conf, traces="full", trace_every=conf["simulation"]["trace_every"],
+                 batch=1, what="1 sample")
+    scn = _build(args, conf)
     out = Path(args.out)
     print(f"simulating {scn.model.name}, {scn.controller.task} task, "
           f"{scn.rollout.n_steps} RK4 steps of {scn.rollout.dt:g} s ...", flush=True)
     summary, tr = simulate(scn)
-    io.write_json(out / "summary.json", summary)
-    io.write_npz(out / "traces.npz", tr)
-    figs = [
-        plots.position_errors(tr, out / "position_errors.png"),
-        plots.orientation_errors(tr, out / "orientation_errors.png"),
-        plots.torques(tr, out / "torques.png", tau_max=summary_tau_max(scn)),
-        plots.robustness(tr, out / "robustness.png"),
-    ]
+    figs = report.write_simulation(out, scn, summary, tr)
     at = summary["after_transient"]
     print(f"after {summary['settle_time']:g} s: RMS ||e_p|| = {at['e_p_rms_m']:.3g} m, "
           f"max ||e_p|| = {at['e_p_max_m']:.3g} m, RMS ||e_eps|| = {at['e_eps_rms']:.3g}, "
@@ -196,53 +290,31 @@ def cmd_simulate(args) -> int:
     return 0
 
 
-def summary_tau_max(scn):
-    import numpy as np
-    return np.asarray(scn.plant.tau_max)
-
-
 def cmd_selfmotion(args) -> int:
-    import numpy as np
-
-    from jaxrobust import io, plots
-    from jaxrobust.simulate import self_motion_comparison
+    from jaxrobust import config, report
+    from jaxrobust.simulate import self_motion_comparison, self_motion_rows
+    check_args(args)
     robot = args.robot or "panda"
     task = args.task or ("position" if robot == "puma560" else "pose")
     extra = {"controller": {"task": task, "criteria": ["manipulability", "joint_limits"]},
              "gains": {"k": args.k, "weights": [0.5, 0.5]}}
     if robot == "panda" and args.q3 is not None:
         # Start with joint 3 turned towards its limit: there the criteria have work to do.
-        from jaxrobust.scenario import panda_joint3_start
-        extra["initial"] = panda_joint3_start(args.q3)
+        extra["initial"] = config.panda_joint3_start(args.q3)
     if robot == "puma560" and task == "position":
         # With no tool the PUMA's task point is its wrist centre, and the position task's
         # null space is the wrist alone; a 0.1 m tool couples the whole arm into it.
         extra["robot"] = {"tool": [0.0, 0.0, args.tool]}
     args.robot = robot
-    scn = _scenario(args, extra)
+    conf = _resolve(args, extra)
+    check_memory(args, conf, traces="full", trace_every=conf["simulation"]["trace_every"],
+                 batch=1, what="1 sample")
+    scn = _build(args, conf)
     out = Path(args.out) / f"{robot}_{task}"
     print(f"self-motion on vs off: {robot}, {task} task ...", flush=True)
     res = self_motion_comparison(scn)
-    rows = {}
-    for key, (summary, tr) in res.items():
-        tr = dict(tr, q_min=np.asarray(scn.plant.q_min), q_max=np.asarray(scn.plant.q_max))
-        res[key] = (summary, tr)
-        io.write_json(out / f"summary_{key}.json", summary)
-        io.write_npz(out / f"traces_{key}.npz", tr)
-        margin = np.min(np.minimum(tr["q"] - tr["q_min"], tr["q_max"] - tr["q"]), axis=1)
-        rows[key] = {
-            "e_p_rms_m": summary["after_transient"]["e_p_rms_m"],
-            "e_eps_rms": summary["after_transient"]["e_eps_rms"],
-            "manipulability_mean": float(np.mean(tr["manipulability"])),
-            "manipulability_min": float(np.min(tr["manipulability"])),
-            "joint_margin_min_deg": float(np.degrees(np.min(margin))),
-            "joint_margin_final_deg": float(np.degrees(margin[-1])),
-            "joint_limit_measure_final": float(_jl_measure(tr["q"][-1], tr["q_min"], tr["q_max"])),
-            "flags": summary["flags"],
-        }
-    io.write_json(out / "comparison.json", rows)
-    plots.self_motion(res["on"][1], res["off"][1], out / "self_motion.png",
-                      robot=f"({robot}, {task})")
+    rows = self_motion_rows(scn, res)
+    report.write_self_motion(out, scn, res, rows, f"({robot}, {task})")
     for key, r in rows.items():
         print(f"{key:>3}: RMS ||e_p|| {r['e_p_rms_m']:.3g} m, manipulability mean "
               f"{r['manipulability_mean']:.4f} (min {r['manipulability_min']:.4f}), "
@@ -253,84 +325,206 @@ def cmd_selfmotion(args) -> int:
     return 0
 
 
-def _jl_measure(q, lo, hi):
-    import numpy as np
-    return np.prod(4 * (hi - q) * (q - lo) / (hi - lo) ** 2)
-
-
 MC_SETTINGS = ("robot", "duration", "dt", "float32", "samples", "uncertainty", "seed", "chunk",
                "spec_p", "plant_set", "no_worst_traces")
 
 
+def _mc_memory(args, conf, samples: int, chunk: int) -> None:
+    from jaxrobust.xla_setup import host_devices
+    batch = min(chunk, samples)
+    check_memory(args, conf, traces="scalars", trace_every=_mc_trace_every(conf), batch=batch,
+                 what=f"{batch} samples per chunk over {host_devices()} host device(s) "
+                      "sharing this machine's memory")
+
+
 def cmd_montecarlo(args) -> int:
-    from jaxrobust import distributed, montecarlo, perturb
-    from jaxrobust import scenario as S
+    from jaxrobust import config, distributed, perturb
+    check_args(args)
     job = distributed.check_args(args.coordinator, args.num_processes, args.process_id,
                                  args.distributed)
-    montecarlo.check_args(args)
     # What `jaxrobust merge` needs to rebuild the study, the files' contents included.
     info = {"command": "montecarlo", "settings": {k: getattr(args, k) for k in MC_SETTINGS},
-            "config_file": args.config, "config": S.load_toml(args.config) if args.config
+            "config_file": args.config, "config": config.load_toml(args.config) if args.config
             else None, "gains_file": args.gains, "gains": _gains_table(args)}
+    conf = _resolve(args, table=info["config"] or {}, gains=info["gains"])
+    _mc_memory(args, conf, args.samples, args.chunk)
     if job is not None:
         # A bad input is refused before this process joins the job (the others would wait
         # for it), and the job is joined before anything starts a JAX backend.
-        conf = copy.deepcopy(info["config"] or {})
-        pert = conf.pop("perturbation", {})
-        for sec, vals in _overrides(args, gains=info["gains"]).items():
-            conf.setdefault(sec, {}).update(vals)
-        S.resolve(conf, robot=args.robot)
+        pert = dict(conf["perturbation"])
         if args.plant_set is not None:
             pert["plant_set"] = args.plant_set
         try:
             perturb.spec_from_dict(pert, args.uncertainty)
         except ValueError as e:
-            raise S.ConfigError(str(e)) from None
+            raise config.ConfigError(str(e)) from None
         distributed.initialize(job, timeout_s=args.wait_timeout)
-    return montecarlo.main(args, _scenario(args), info=info)
+    scn = _build(args, conf)
+    spec = _spec(scn, args.uncertainty, args.plant_set)
+    return _monte_carlo(scn, spec, info["settings"], Path(args.out), resume=args.resume,
+                        progress=not args.no_progress, wait_timeout=args.wait_timeout,
+                        info=info)
 
 
 def cmd_merge(args) -> int:
     import argparse
     import json
 
-    import numpy as np
-
-    from jaxrobust import montecarlo
-    from jaxrobust import scenario as S
+    from jaxrobust import config
+    check_args(args)
     path = Path(args.out) / "command.json"
     if not path.is_file():
-        raise S.ConfigError(f"{path} does not exist: `jaxrobust merge` merges a run made by "
-                            "`jaxrobust montecarlo` (or run that command again with --resume)")
+        raise config.ConfigError(f"{path} does not exist: `jaxrobust merge` merges a run made "
+                                 "by `jaxrobust montecarlo` (or run that command again with "
+                                 "--resume)")
     try:
         info = json.loads(path.read_text())
-        st = info["settings"]
-        mc = argparse.Namespace(**{k: st[k] for k in MC_SETTINGS}, out=args.out,
-                                merge_only=True, resume=True, no_progress=True, gains=None,
-                                config=None)
+        st = {k: info["settings"][k] for k in MC_SETTINGS}
     except (ValueError, KeyError, TypeError) as e:
-        raise S.ConfigError(f"{path} is not the settings file of a `jaxrobust montecarlo` run "
-                            f"({type(e).__name__}: {e})") from None
-    mc.no_worst_traces = bool(st.get("no_worst_traces")) or args.no_worst_traces
-    o = _overrides(mc, gains=info.get("gains"))
-    conf = copy.deepcopy(info.get("config") or {})
-    perturbation = conf.pop("perturbation", {})
-    for sec, vals in o.items():
-        conf.setdefault(sec, {}).update(vals)
-    scn = S.load(None, robot=st["robot"], overrides=conf,
-                 dtype=np.float32 if st["float32"] else np.float64)
-    scn.config["perturbation"] = perturbation  # as S.load does for a file's table
-    return montecarlo.main(mc, scn)
+        raise config.ConfigError(f"{path} is not the settings file of a `jaxrobust montecarlo` "
+                                 f"run ({type(e).__name__}: {e})") from None
+    st["no_worst_traces"] = bool(st.get("no_worst_traces")) or args.no_worst_traces
+    run_args = argparse.Namespace(config=None, gains=None, **st)
+    conf = _resolve(run_args, table=info.get("config") or {}, gains=info.get("gains"))
+    scn = _build(run_args, conf)
+    spec = _spec(scn, st["uncertainty"], st["plant_set"])
+    return _monte_carlo(scn, spec, st, Path(args.out), merge_only=True)
+
+
+def _monte_carlo(scn, spec, st: dict, out: Path, *, merge_only: bool = False,
+                 resume: bool = True, progress: bool = False, wait_timeout: float = 600.0,
+                 info: dict | None = None) -> int:
+    """Run (or, ``merge_only``, collect) a Monte Carlo study and write its report."""
+    import jax
+
+    from jaxrobust import montecarlo, report, uub
+    pid, pcount = jax.process_index(), jax.process_count()
+    job = f"process {pid} of {pcount}, " if pcount > 1 else ""
+    if merge_only:
+        print(f"merging the Monte Carlo run in {out}", flush=True)
+        data, timing, cfg = montecarlo.collect(scn, spec, st["samples"], st["seed"], out)
+    else:
+        print(f"Monte Carlo: {st['samples']} samples of {scn.model.name} "
+              f"({scn.controller.task} task), plant set {spec.plant_set}, uncertainty "
+              f"{st['uncertainty']:.0%}, seed {st['seed']}, {job}{len(jax.local_devices())} "
+              f"device(s) -> {out}", flush=True)
+        data, timing, cfg = montecarlo.run(scn, spec, st["samples"], st["seed"], out,
+                                           chunk=st["chunk"], resume=resume, progress=progress,
+                                           wait_timeout=wait_timeout, info=info)
+    if data is None:
+        print(f"process {pid} of {pcount}: {timing['samples_run']} samples written to "
+              f"{out / 'chunks'}; process 0 merges the run", flush=True)
+        return 0
+    summary, per = uub.analyse(scn, data, cfg, spec_p=st["spec_p"])
+    report.write_report(out, scn, spec, data, summary, per, cfg, timing, st["seed"],
+                        worst_traces=not st.get("no_worst_traces", False))
+    u, c = summary["uub"], summary["claims"]
+    print(f"diverged {summary['diverged']}/{summary['samples']}; median sup||z|| after T_s "
+          f"{summary['quantiles']['z_sup']['p50']:.3g} vs Theorem 1 bound "
+          f"{u['bound_at_Ts']['p50']:.3g}; inside the bound at T_s "
+          f"{report.ci(c['inside_bound_at_Ts'])}, pointwise "
+          f"{report.ci(c['inside_bound_pointwise'])}; (29) held throughout "
+          f"{report.ci(c['assumption_29_held_throughout'])}")
+    print(f"wrote {out / 'report.md'}, summary.json, samples.npz, samples.csv and figures")
+    return 0
 
 
 def cmd_worstcase(args) -> int:
-    from jaxrobust import worstcase
-    return worstcase.main(args, _scenario(args))
+    from jaxrobust import config, report, worstcase
+    check_args(args)
+    try:
+        sc = worstcase.SearchConfig(metric=args.metric, starts=args.starts, corners=args.corners,
+                                    pool=args.pool if args.pool is not None else 2 * args.starts,
+                                    iterations=args.iterations, lr=args.lr,
+                                    surrogate=args.surrogate, temperature=args.temperature,
+                                    seed=args.seed, random_comparison=not args.no_random)
+    except config.ConfigError as e:
+        raise config.ConfigError(str(e).replace("worstcase.", "--")) from None
+    conf = _resolve(args)
+    check_memory(args, conf, traces="scalars", trace_every=_mc_trace_every(conf),
+                 batch=sc.starts, what=f"{sc.starts} starts in one gradient batch",
+                 reverse=True)
+    scn = _build(args, conf)
+    spec = _spec(scn, args.uncertainty, args.plant_set)
+    out = Path(args.out)
+    print(f"worst-case search: {sc.metric} on {scn.model.name} ({scn.controller.task} task), "
+          f"{sc.starts} starts ({sc.corners} corners) x {sc.iterations} iterations, pool "
+          f"{sc.pool}, uncertainty {args.uncertainty:.0%}, {sc.rollouts} rollouts -> {out}",
+          flush=True)
+    res = worstcase.search(scn, spec, sc, progress=not args.no_progress)
+    s = report.write_worstcase(out, res, scn, spec)
+    line = f"worst {sc.metric} found {s['search_max']:.6g} (starts' max {s['start_max']:.6g})"
+    if sc.random_comparison:
+        line += f"; random sampling max over {s['random']['n']} rollouts {s['random']['max']:.6g}"
+    line += f"; {s['reference']['name']}: {s['reference']['value']:.6g}"
+    print(line)
+    print(f"wrote {out / 'summary.json'}, worst_variates.npz, worst_plant.json and figures")
+    return 0
 
 
 def cmd_tune(args) -> int:
-    from jaxrobust import tune
-    return tune.main(args, _scenario(args))
+    import time
+
+    from jaxrobust import report, tune
+    check_args(args)
+    conf = _resolve(args)
+    test_size = max(args.batch, 16)
+    check_memory(args, conf, traces="none", trace_every=conf["simulation"]["trace_every"],
+                 batch=args.batch, what=f"a training batch of {args.batch}",
+                 reverse=args.gradient == "reverse")
+    _mc_memory(args, conf, test_size, test_size)
+    scn = _build(args, conf)
+    spec = _spec(scn, args.uncertainty)
+    out = Path(args.out)
+    print(f"tuning {scn.model.name} gains: {args.iterations} iterations, batch {args.batch}, "
+          f"uncertainty {args.uncertainty:.0%} -> {out}", flush=True)
+    t0 = time.perf_counter()
+    res = tune.tune(scn, spec, iterations=args.iterations, batch=args.batch, seed=args.seed,
+                    lr=args.lr, gradient=args.gradient, progress=not args.no_progress)
+    wall = time.perf_counter() - t0
+    print(f"gradient-free baseline: random search at the same {res.history['rollouts']} "
+          "rollouts ...", flush=True)
+    rs_gains, _ = tune.random_search(scn, spec, res.history["rollouts"], batch=args.batch,
+                                     seed=args.seed)
+    test_seed = args.seed + 2
+    ev = {k: tune.evaluate(scn, spec, g, test_seed, test_size)
+          for k, g in (("before", scn.gains), ("after", res.gains), ("random_search", rs_gains))}
+    print(f"held-out test batch through the Monte Carlo engine, before and after "
+          f"({test_size} samples each) ...", flush=True)
+    t_mc = time.perf_counter()
+    mc = report.held_out_reports(scn, spec, {"before": scn.gains, "after": res.gains},
+                                 test_seed, test_size, out)
+    mc_s = time.perf_counter() - t_mc
+    diag = None
+    if not args.no_grad_diagnostic:
+        print("gradient norm vs horizon (forward-mode sensitivities, one more compile) ...",
+              flush=True)
+        t_d = time.perf_counter()
+        diag = tune.gradient_vs_horizon(scn, spec, {"before": scn.gains, "after": res.gains},
+                                        seed=args.seed)
+        diag["wall_s"] = time.perf_counter() - t_d
+    summary = report.write_tune(out, scn, res, rs_gains, ev, mc, diag,
+                                {"wall_s": wall, "test_monte_carlo_s": mc_s})
+    before, after, baseline = ev["before"], ev["after"], ev["random_search"]
+    print(f"test batch ({test_size} held-out samples): tracking cost "
+          f"{before['tracking_cost_mean']:.3g} -> {after['tracking_cost_mean']:.3g} "
+          f"({summary['improvement_tracking_cost']:.2f}x), "
+          f"peak torque {before['tau_peak_max_Nm']:.3g} -> {after['tau_peak_max_Nm']:.3g} N m, "
+          f"stopped {after['stopped']}; random search at equal rollouts: "
+          f"{baseline['tracking_cost_mean']:.3g}")
+    for k, r in mc.items():
+        print(f"test Monte Carlo, {k} tuning: median sup||z|| after T_s {r['z_sup_median']:.3g} "
+              f"(Theorem 1 bound {r['bound_at_Ts_median']:.3g}, inside {r['inside_bound']:.0%}), "
+              f"P(spec) {r['spec_probability']:.3g}, diverged {r['diverged']}")
+    if diag is not None:
+        hs = summary["grad_vs_horizon"]
+        print("gradient norm at T/2 -> T: " + ", ".join(
+            f"{k} {hs[k]['grad_norm_at_T_half']:.3g} -> {hs[k]['grad_norm_at_T']:.3g}"
+            for k in ("before", "after")))
+    print(f"wrote {out / 'gains.toml'} and summary.json, loss.png, gains.png, "
+          f"test_envelopes.png, grad_vs_horizon.png "
+          f"(compile {res.timing['compile_s']:.1f} s, run {res.timing['run_s']:.1f} s)")
+    return 0
 
 
 COMMANDS = {"simulate": cmd_simulate, "selfmotion": cmd_selfmotion,
@@ -346,8 +540,8 @@ def main(argv=None) -> int:
     configure_host()
     import jax
     jax.config.update("jax_enable_x64", not getattr(args, "float32", False))
+    from jaxrobust.config import ConfigError
     from jaxrobust.distributed import DistributedError
-    from jaxrobust.scenario import ConfigError
     try:
         return COMMANDS[args.command](args)
     except ConfigError as e:

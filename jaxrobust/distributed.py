@@ -33,7 +33,8 @@ import time
 import uuid
 from pathlib import Path
 
-from jaxrobust.scenario import ConfigError
+from jaxrobust.config import ConfigError
+from jaxrobust.io import differences
 
 BEAT_S = 2.0  # heartbeat period
 STALE_S = 30.0  # a heartbeat that has not moved for this long: the process is gone
@@ -195,18 +196,6 @@ def fetch(key: str, timeout_s: float, what: str, sender: int | None = None, coun
         if peers is not None and peers.gone(sender):
             raise DistributedError(f"process {sender} left the job before sending its {what} "
                                    "(see its output)")
-
-
-def differences(a: dict, b: dict, prefix: str = "") -> list[str]:
-    """``['seed: 11 vs 12', 'rollout.dt: ...']``, the settings in which two manifests differ."""
-    out = []
-    for k in sorted(set(a) | set(b)):
-        x, y = a.get(k), b.get(k)
-        if isinstance(x, dict) and isinstance(y, dict):
-            out += differences(x, y, f"{prefix}{k}.")
-        elif x != y:
-            out.append(f"{prefix}{k}: {json.dumps(x)} vs {json.dumps(y)}")
-    return out
 
 
 def agree(ns: str, manifest: dict, pid: int, count: int, timeout_s: float) -> None:

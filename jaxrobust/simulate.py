@@ -11,10 +11,13 @@ from __future__ import annotations
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from jaxrobust import rollout as ro
 from jaxrobust import scenario as S
+from jaxrobust import subtasks
+from jaxrobust.stiffness import stiffness
 
 
 def status_names(status: int) -> list[str]:
@@ -47,14 +50,17 @@ def summarize(scn: S.Scenario, res: ro.Result) -> dict:
                        "sigma_min": m["sigma_min"], "joint_margin_min_rad": m["joint_margin_min"]},
         "assumption_29": {"fraction_of_time_held": m["assumption_frac"],
                           "worst_ratio": m["assumption_ratio_max"]},
-        "stiffness": S.stiffness(scn),
+        "stiffness": stiffness(scn),
         "metrics": m,
         "initial_q_deg": np.degrees(np.asarray(scn.init.q)).tolist(),
     }
 
 
-def simulate(scn: S.Scenario):
-    """Run ``scn`` once with full traces; returns ``(summary, traces, timing)``."""
+def simulate(scn: S.Scenario) -> tuple[dict, dict]:
+    """Run ``scn`` once with full traces; returns ``(summary, traces)``: the JSON-able
+    :func:`summarize` (with ``wall_time_s``, the run's wall time including its compile)
+    and ``name -> (n_trace, ...)`` NumPy traces (:class:`~jaxrobust.rollout.RolloutConfig`
+    ``traces="full"``)."""
     scn = scn.with_rollout(traces="full")
     t0 = time.perf_counter()
     res = jax.block_until_ready(scn.run())
@@ -77,3 +83,26 @@ def self_motion_comparison(scn: S.Scenario):
     from dataclasses import replace
     off = simulate(replace(scn, gains=off_gains))
     return {"on": on, "off": off}
+
+
+def self_motion_rows(scn: S.Scenario, res: dict) -> dict:
+    """``{"on": row, "off": row}`` of :func:`self_motion_comparison`'s ``res``: tracking
+    after the transient, manipulability (46) mean and min, the smallest joint-limit
+    margin (deg) over the run and at the end, the joint-limit measure (47)
+    (:func:`jaxrobust.subtasks.joint_limits`) at the end, and the flags."""
+    lo, hi = np.asarray(scn.plant.q_min), np.asarray(scn.plant.q_max)
+    rows = {}
+    for key, (summary, tr) in res.items():
+        margin = np.min(np.minimum(tr["q"] - lo, hi - tr["q"]), axis=1)
+        rows[key] = {
+            "e_p_rms_m": summary["after_transient"]["e_p_rms_m"],
+            "e_eps_rms": summary["after_transient"]["e_eps_rms"],
+            "manipulability_mean": float(np.mean(tr["manipulability"])),
+            "manipulability_min": float(np.min(tr["manipulability"])),
+            "joint_margin_min_deg": float(np.degrees(np.min(margin))),
+            "joint_margin_final_deg": float(np.degrees(margin[-1])),
+            "joint_limit_measure_final": float(subtasks.joint_limits(
+                scn.plant, jnp.asarray(tr["q"][-1], scn.plant.q_min.dtype))),
+            "flags": summary["flags"],
+        }
+    return rows

@@ -181,6 +181,16 @@ def quantiles(x, qs=(5, 50, 95)) -> dict:
     return out
 
 
+def lambda2(m2, task_m: int = 6, hemisphere: bool = True):
+    """Theorem 1's upper constant of ``V <= lambda2 ||z||^2 (+ phi)`` from (36) (see
+    :func:`theorem_bound`): pose task ``max(2, m2/2)`` in the hemisphere form (``phi``
+    absorbed), ``max(1, m2/2)`` with ``phi`` carried; position task ``max(1/2, m2/2)``."""
+    m2 = np.asarray(m2, float)
+    if task_m != 6:
+        return np.maximum(0.5, m2 / 2)
+    return np.maximum(2.0, m2 / 2) if hemisphere else np.maximum(1.0, m2 / 2)
+
+
 def theorem_bound(m1, m2, K_p, K_o, K_q, eps, V0, t, phi_bar=None, task_m=6):
     """Theorem 1's bound on ``||z_q(t)||``, derived from (36) and (39) (PAPER_NOTES note 2).
 
@@ -208,12 +218,11 @@ def theorem_bound(m1, m2, K_p, K_o, K_q, eps, V0, t, phi_bar=None, task_m=6):
     """
     m1, m2 = np.asarray(m1, float), np.asarray(m2, float)
     lam1 = np.minimum(0.5, m1 / 2)
+    lam2 = lambda2(m2, task_m, hemisphere=phi_bar is None)
     if task_m == 6:
         lam3 = np.minimum(np.min(K_q), min(np.min(K_p), np.min(K_o)))
-        lam2 = np.maximum(1.0, m2 / 2) if phi_bar is not None else np.maximum(2.0, m2 / 2)
     else:
         lam3 = np.minimum(np.min(K_q), np.min(K_p))
-        lam2 = np.maximum(0.5, m2 / 2)
         phi_bar = None
     pb = 0.0 if phi_bar is None else np.asarray(phi_bar, float)
     a = lam3 / lam2

@@ -2,7 +2,7 @@
 
 A sweep is a list of points, each a set of scenario overrides (TOML-shaped
 dicts) and optionally a perturbation level; every point runs
-:func:`jaxrobust.montecarlo.run` and :func:`~jaxrobust.montecarlo.analyse` on the
+:func:`jaxrobust.montecarlo.run` and :func:`jaxrobust.uub.analyse` on the
 same seed (so the points see the same perturbation draws: common random
 numbers), and the sweep collects one row per point: quantiles of the empirical
 ultimate bound, Theorem 1's bound, the fraction of samples inside it, the
@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxrobust import io, montecarlo, perturb
+from jaxrobust import montecarlo, perturb, report, uub
 from jaxrobust import scenario as S
 
 
@@ -28,7 +28,8 @@ def run_sweep(name: str, points: list[dict], *, samples: int = 32, seed: int = 0
               progress: bool = True) -> dict:
     """Run every point; ``points[k] = {"label": x, "overrides": {...}, "uncertainty": u}``.
 
-    Writes ``OUT/NAME.csv`` and ``OUT/NAME.json`` and returns the columns.
+    Writes ``OUT/NAME.csv`` and ``OUT/NAME.json`` (:func:`jaxrobust.report.write_sweep`)
+    and returns the columns.
     """
     out = Path(out)
     rows = []
@@ -46,7 +47,7 @@ def run_sweep(name: str, points: list[dict], *, samples: int = 32, seed: int = 0
             print(f"[{name}] point {k + 1}/{len(points)}: {pt['label']}", flush=True)
         data, timing, cfg = montecarlo.run(scn, spec, samples, seed, folder, chunk=chunk,
                                            progress=progress)
-        summary, per = montecarlo.analyse(scn, data, cfg, spec_p=spec_p)
+        summary, per = uub.analyse(scn, data, cfg, spec_p=spec_p)
         q = summary["quantiles"]
         u = summary["uub"]
         rows.append({
@@ -68,11 +69,7 @@ def run_sweep(name: str, points: list[dict], *, samples: int = 32, seed: int = 0
             "diverged": summary["diverged"], "stopped": summary["stopped"],
             "compile_s": timing["compile_s"], "run_s": timing["run_s"],
         })
-    cols = {k: [r[k] for r in rows] for k in rows[0]}
-    io.write_csv(out / f"{name}.csv", cols)
-    io.write_json(out / f"{name}.json", {"name": name, "samples": samples, "seed": seed,
-                                         "rows": rows})
-    return cols
+    return report.write_sweep(out, name, samples, seed, rows)
 
 
 def plot_bounds(name: str, x, cols: dict, out="runs/sweeps", xlabel="", logx=True,

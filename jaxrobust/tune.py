@@ -19,7 +19,7 @@ The paper tuned (51) by hand. :func:`tune` makes that a repeatable optimisation:
              + w_stiff max(0, dt lambda / s_lim - 1)^2
 
   where ``lambda = (rho0^2 / eps + max K_q) / lambda_min(M)`` is the loop's fastest
-  rate (:func:`jaxrobust.scenario.robust_rate`): without that term the tuner (gradient
+  rate (:func:`jaxrobust.stiffness.robust_rate`): without that term the tuner (gradient
   and random search alike) raised ``rho^2 / eps`` until ``dt lambda`` was 6-40, past
   RK4's stability limit 2.785, where the simulated loop chatters and its low cost is
   an artefact of ``dt``. Defaults: ``s_p = 1 mm``, ``s_o = 1e-3``, ``tau_s = 10 N m``,
@@ -41,8 +41,7 @@ import dataclasses
 import time
 from dataclasses import dataclass
 from functools import partial
-from pathlib import Path
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -52,9 +51,13 @@ import optax
 from jaxrobust import controller as ctl
 from jaxrobust import perturb
 from jaxrobust import rollout as ro
-from jaxrobust import scenario as S
+from jaxrobust.config import GAIN_FIELDS, ConfigError
+from jaxrobust.stiffness import min_inertia, robust_rate
 
-FIELDS = ("K_p", "K_o", "K_q", "rho", "eps", "k", "weights")
+if TYPE_CHECKING:
+    from jaxrobust.scenario import Scenario
+
+FIELDS = GAIN_FIELDS  # Gains' fields, one log-space parameter each
 DEFAULT_FROZEN = ("rho1", "rho2", "k", "weights")
 RHO_FLOOR = 1e-3  # a frozen-at-zero rho1/rho2 that is unfrozen starts here
 
@@ -75,16 +78,8 @@ class Objective:
     cvar_alpha: float = 0.9
 
 
-class Params(NamedTuple):
-    """Log-space parameters (one array per gain field)."""
-
-    K_p: jax.Array
-    K_o: jax.Array
-    K_q: jax.Array
-    rho: jax.Array
-    eps: jax.Array
-    k: jax.Array
-    weights: jax.Array
+Params = NamedTuple("Params", [(f, jax.Array) for f in FIELDS])
+Params.__doc__ = "Log-space parameters: one array per gain field (``FIELDS``), as ``Gains``."
 
 
 def from_gains(g: ctl.Gains) -> Params:
@@ -101,7 +96,7 @@ def masks(g: ctl.Gains, freeze=DEFAULT_FROZEN) -> Params:
     allowed = set(FIELDS) | {"rho0", "rho1", "rho2"}
     for f in freeze:
         if f not in allowed:
-            raise S.ConfigError(f"freeze: unknown parameter {f!r}; allowed: {sorted(allowed)}")
+            raise ConfigError(f"freeze: unknown parameter {f!r}; allowed: {sorted(allowed)}")
     m = {f: jnp.ones_like(getattr(g, f)) for f in FIELDS}
     for f in freeze:
         if f.startswith("rho") and len(f) == 4:
@@ -127,13 +122,15 @@ def integral_cost(cost_p, cost_o, cost_tau, horizon, obj: Objective, n: int):
     return track + obj.w_tau * cost_tau / (horizon * n * obj.tau_scale**2)
 
 
-def sample_costs(m: ro.Metrics, status, obj: Objective, duration: float, n: int):
+def sample_costs(m: ro.Metrics, status, obj: Objective, duration: float, n: int,
+                 stop_mask: int):
     """``J_i`` of one sample from its rollout metrics."""
     limit = obj.w_lim * (m.tau_excess / obj.tau_scale) ** 2
     J = (integral_cost(m.tracking_cost, m.tracking_cost_o, m.torque_cost, duration, obj, n)
          + limit + obj.w_ub * m.z_sup**2)
-    # A stopped (diverged, limit-crossing, singular) sample costs a large constant.
-    return jnp.where((status & (ro.NONFINITE | ro.JOINT_LIMIT | ro.SINGULAR)) != 0, 1e6, J)
+    # A stopped sample (any stop_on flag: diverged, limit-crossing, singular) costs a
+    # large constant.
+    return jnp.where((status & stop_mask) != 0, 1e6, J)
 
 
 def aggregate(J, obj: Objective):
@@ -152,7 +149,7 @@ class Batch(NamedTuple):
     keys: jax.Array
 
 
-def make_batch(scn: S.Scenario, spec: perturb.Spec, seed: int, size: int) -> Batch:
+def make_batch(scn: Scenario, spec: perturb.Spec, seed: int, size: int) -> Batch:
     """``size`` perturbed samples drawn exactly as the Monte Carlo draws them."""
     def one(i):
         v, plant, dist, init = perturb.draw(spec, seed, i, scn.model, scn.disturbance, scn.init)
@@ -163,11 +160,11 @@ def make_batch(scn: S.Scenario, spec: perturb.Spec, seed: int, size: int) -> Bat
 
 def stiffness_penalty(gains: ctl.Gains, lam_min, dt, obj: Objective):
     """``w_stiff max(0, dt lambda / s_lim - 1)^2`` (see the module docstring)."""
-    stiff = dt * S.robust_rate(gains, lam_min)
+    stiff = dt * robust_rate(gains, lam_min)
     return obj.w_stiff * jnp.maximum(stiff / obj.stiff_limit - 1.0, 0.0) ** 2
 
 
-def loss_function(scn: S.Scenario, base: ctl.Gains, mask: Params, obj: Objective,
+def loss_function(scn: Scenario, base: ctl.Gains, mask: Params, obj: Objective,
                   cfg: ro.RolloutConfig):
     """``loss(params, batch) -> (loss, (J (B,), metrics, status))``."""
     n = scn.model.dof
@@ -180,10 +177,11 @@ def loss_function(scn: S.Scenario, base: ctl.Gains, mask: Params, obj: Objective
         plant = plant.replace(**{f: getattr(scn.model, f) for f in ro.KINEMATIC_FIELDS})
         res = ro.rollout(plant, scn.model, gains, scn.trajectory, dist, init, cfg,
                          scn.controller, key=key, noise=scn.noise, obstacles=scn.obstacles)
-        return sample_costs(res.metrics, res.status, obj, duration, n), res.metrics, res.status
+        return (sample_costs(res.metrics, res.status, obj, duration, n, cfg.stop_mask),
+                res.metrics, res.status)
 
     with jax.ensure_compile_time_eval():  # a constant, also when built inside a jit
-        lam_min = S.min_inertia(scn)
+        lam_min = min_inertia(scn)
 
     def loss(p: Params, batch: Batch):
         gains = to_gains(p, base, mask)
@@ -211,7 +209,7 @@ def value_and_grad(loss, mask: Params, mode: str = "reverse"):
     step is under ``jax.checkpoint`` when the rollout config says so).
     """
     if mode not in GRADIENT_MODES:
-        raise S.ConfigError(f"gradient mode {mode!r} is not allowed; expected one of "
+        raise ConfigError(f"gradient mode {mode!r} is not allowed; expected one of "
                             f"{GRADIENT_MODES}")
     if mode == "reverse":
         def vg(p, batch):
@@ -258,7 +256,7 @@ def forward_jacobian(f, p: Params, mask: Params):
     return first(value), tangent(dvalue), first(aux)
 
 
-def horizon_cost_function(scn: S.Scenario, spec: perturb.Spec, *, seed: int = 0,
+def horizon_cost_function(scn: Scenario, spec: perturb.Spec, *, seed: int = 0,
                           size: int = 2, freeze=DEFAULT_FROZEN, obj: Objective = Objective()):
     """``(f, mask)``: ``f(p) -> (J(h) (K,), h (K,))``, the integral part of the tuning cost
     (:func:`integral_cost`: tracking + torque) over ``[0, h]`` for every trace time ``h``
@@ -286,7 +284,7 @@ def horizon_cost_function(scn: S.Scenario, spec: perturb.Spec, *, seed: int = 0,
     return f, mask
 
 
-def gradient_vs_horizon(scn: S.Scenario, spec: perturb.Spec, gains: dict, *, seed: int = 0,
+def gradient_vs_horizon(scn: Scenario, spec: perturb.Spec, gains: dict, *, seed: int = 0,
                         size: int = 2, freeze=DEFAULT_FROZEN, obj: Objective = Objective(),
                         compiler_options=None) -> dict:
     """The norm of ``d J(h) / d log-gains`` against the horizon ``h`` for every trace time
@@ -314,13 +312,18 @@ def gradient_vs_horizon(scn: S.Scenario, spec: perturb.Spec, gains: dict, *, see
     return outp
 
 
+def gains_dict(g: ctl.Gains) -> dict:
+    """``field -> list`` (JSON-able) of the gains ``g``."""
+    return {f: np.asarray(getattr(g, f)).tolist() for f in FIELDS}
+
+
 class TuneResult(NamedTuple):
     gains: ctl.Gains
     history: dict
     timing: dict
 
 
-def tune(scn: S.Scenario, spec: perturb.Spec, *, iterations: int = 40, batch: int = 16,
+def tune(scn: Scenario, spec: perturb.Spec, *, iterations: int = 40, batch: int = 16,
          val_batch: int | None = None, seed: int = 0, lr: float = 0.05,
          freeze=DEFAULT_FROZEN, obj: Objective = Objective(), patience: int = 10,
          gradient: str = "reverse", progress: bool = True) -> TuneResult:
@@ -328,7 +331,7 @@ def tune(scn: S.Scenario, spec: perturb.Spec, *, iterations: int = 40, batch: in
     ``gradient``: ``"reverse"`` (default, as the CLI) or ``"forward"`` mode
     (:func:`value_and_grad`)."""
     if iterations < 1 or batch < 1:
-        raise S.ConfigError("iterations and batch must be integers >= 1")
+        raise ConfigError("iterations and batch must be integers >= 1")
     cfg = dataclasses.replace(scn.rollout, traces="none", checkpoint=gradient == "reverse")
     base = scn.gains
     mask = masks(base, freeze)
@@ -365,7 +368,7 @@ def tune(scn: S.Scenario, spec: perturb.Spec, *, iterations: int = 40, batch: in
         hist["train"].append(float(value))
         hist["val"].append(v)
         hist["grad_norm"].append(float(gnorm))
-        hist["gains"].append(_gains_dict(to_gains(p, base, mask)))
+        hist["gains"].append(gains_dict(to_gains(p, base, mask)))
         if np.isfinite(v) and v < best[0]:
             best, since_best = (v, p, it + 1), 0
         else:
@@ -400,7 +403,7 @@ def _bar_update(bar, it, train, val):
         bar.update(1)
 
 
-def random_search(scn: S.Scenario, spec: perturb.Spec, rollouts: int, *, batch: int = 16,
+def random_search(scn: Scenario, spec: perturb.Spec, rollouts: int, *, batch: int = 16,
                   seed: int = 0, sigma: float = 0.3, freeze=DEFAULT_FROZEN,
                   obj: Objective = Objective()) -> tuple[ctl.Gains, list]:
     """Gradient-free baseline: ``(1 + 1)``-style random search in log space on the same
@@ -429,7 +432,7 @@ def random_search(scn: S.Scenario, spec: perturb.Spec, rollouts: int, *, batch: 
     return to_gains(p, base, mask), hist
 
 
-def evaluate(scn: S.Scenario, spec: perturb.Spec, gains: ctl.Gains, seed: int, size: int,
+def evaluate(scn: Scenario, spec: perturb.Spec, gains: ctl.Gains, seed: int, size: int,
              obj: Objective = Objective()) -> dict:
     """Mean cost and metrics of ``gains`` on a batch (the held-out test batch)."""
     cfg = dataclasses.replace(scn.rollout, traces="none")
@@ -438,7 +441,7 @@ def evaluate(scn: S.Scenario, spec: perturb.Spec, gains: ctl.Gains, seed: int, s
     b = make_batch(scn, spec, seed, size)
     value, (J, m, status) = jax.jit(loss_function(scn, base, mask, obj, cfg))(
         from_gains(gains), b)
-    stopped = (np.asarray(status) & (ro.NONFINITE | ro.JOINT_LIMIT | ro.SINGULAR)) != 0
+    stopped = (np.asarray(status) & cfg.stop_mask) != 0
     return {
         "loss": float(value), "cost_mean": float(np.mean(np.asarray(J))),
         "tracking_cost_mean": float(np.mean(np.asarray(m.tracking_cost))),
@@ -447,156 +450,5 @@ def evaluate(scn: S.Scenario, spec: perturb.Spec, gains: ctl.Gains, seed: int, s
         "tau_peak_max_Nm": float(np.max(np.asarray(m.tau_peak))),
         "z_sup_max": float(np.max(np.asarray(m.z_sup))),
         "stopped": int(stopped.sum()), "samples": size,
-        "dt_times_rate": float(cfg.dt * S.robust_rate(gains, S.min_inertia(scn))),
+        "dt_times_rate": float(cfg.dt * robust_rate(gains, min_inertia(scn))),
     }
-
-
-def test_monte_carlo(scn: S.Scenario, spec: perturb.Spec, gains: dict, seed: int, size: int,
-                     out) -> dict:
-    """The held-out test batch through the Monte Carlo engine once per set of ``gains``
-    (``{label: Gains}``; the same samples as :func:`evaluate` draws with ``seed``): a full
-    Monte Carlo folder ``out/test_<label>`` each, and ``out/test_envelopes.png`` with their
-    error envelopes on the same axes. Returns ``{label: summary of the UUB check}``."""
-    import shutil
-
-    from jaxrobust import montecarlo, plots
-    out = Path(out)
-    groups, rows = {}, {}
-    for label, g in gains.items():
-        s = dataclasses.replace(scn, gains=g)
-        folder = out / f"test_{label}"
-        if folder.exists():
-            shutil.rmtree(folder)
-        data, timing, cfg = montecarlo.run(s, spec, size, seed, folder, chunk=size,
-                                           progress=False)
-        summary, per = montecarlo.analyse(s, data, cfg)
-        montecarlo.write_report(folder, s, spec, data, summary, per, cfg, timing, seed,
-                                worst_traces=False)
-        t, groups[label] = montecarlo.envelope_series(s, data, cfg)
-        q, u = summary["quantiles"], summary["uub"]
-        rows[label] = {"z_sup_median": q["z_sup"]["p50"], "z_sup_max": q["z_sup"]["max"],
-                       "e_p_max_p95_m": q["e_p_max"]["p95"],
-                       "bound_at_Ts_median": u["bound_at_Ts"]["p50"],
-                       "inside_bound": u["fraction_inside_bound"],
-                       "assumption_29_held_throughout": u["assumption_29_held_throughout"],
-                       "spec_probability": summary["spec"]["probability"],
-                       "diverged": summary["diverged"], "stopped": summary["stopped"]}
-    plots.envelopes(t, None, out / "test_envelopes.png", groups=groups,
-                    title=f"Held-out test batch ({size} samples): " + " vs ".join(gains))
-    return rows
-
-
-def _horizon_summary(diag):
-    """Growth of the gradient norm over the second half of the horizon, per gain set."""
-    if diag is None:
-        return None
-    out = {"wall_s": diag["wall_s"]}
-    for k in ("before", "after"):
-        g = np.asarray(diag[k]["grad_norm"])
-        out[k] = {"grad_norm_at_T": float(g[-1]), "grad_norm_at_T_half": float(g[len(g) // 2]),
-                  "max_over_h": float(np.max(g))}
-    return out
-
-
-def _gains_dict(g: ctl.Gains) -> dict:
-    return {f: np.asarray(getattr(g, f)).tolist() for f in FIELDS}
-
-
-def gains_toml(g: ctl.Gains) -> str:
-    """A ``[gains]`` table that ``simulate``, ``montecarlo`` and ``tune`` accept (``--gains``)."""
-    lines = ["# Tuned by `jaxrobust tune`", "[gains]"]
-    for f in FIELDS:
-        v = np.asarray(getattr(g, f))
-        lines.append(f"{f} = {repr(float(v)) if v.ndim == 0 else [float(x) for x in v]}")
-    return "\n".join(lines) + "\n"
-
-
-def main(args, scn: S.Scenario) -> int:
-    """The ``jaxrobust tune`` command."""
-    from jaxrobust import io, montecarlo, plots
-    for name, val, ok, allowed in (
-        ("--iterations", args.iterations, args.iterations >= 1, "an integer >= 1"),
-        ("--batch", args.batch, args.batch >= 1, "an integer >= 1"),
-        ("--uncertainty", args.uncertainty, 0 <= args.uncertainty < 1, "0 <= u < 1"),
-        ("--seed", args.seed, args.seed >= 0, "an integer >= 0"),
-        ("--lr", args.lr, np.isfinite(args.lr) and args.lr > 0, "a number > 0"),
-    ):
-        if not ok:
-            raise S.ConfigError(f"{name} = {val} is not allowed; expected {allowed}")
-    spec = montecarlo.command_spec(scn, args.uncertainty)
-    out = Path(args.out)
-    print(f"tuning {scn.model.name} gains: {args.iterations} iterations, batch {args.batch}, "
-          f"uncertainty {args.uncertainty:.0%} -> {out}", flush=True)
-    t0 = time.perf_counter()
-    res = tune(scn, spec, iterations=args.iterations, batch=args.batch, seed=args.seed,
-               lr=args.lr, gradient=args.gradient, progress=not args.no_progress)
-    wall = time.perf_counter() - t0
-    print(f"gradient-free baseline: random search at the same {res.history['rollouts']} "
-          "rollouts ...", flush=True)
-    rs_gains, rs_hist = random_search(scn, spec, res.history["rollouts"], batch=args.batch,
-                                      seed=args.seed)
-    test_seed, test_size = args.seed + 2, max(args.batch, 16)
-    before = evaluate(scn, spec, scn.gains, test_seed, test_size)
-    after = evaluate(scn, spec, res.gains, test_seed, test_size)
-    baseline = evaluate(scn, spec, rs_gains, test_seed, test_size)
-    out.mkdir(parents=True, exist_ok=True)
-    print(f"held-out test batch through the Monte Carlo engine, before and after "
-          f"({test_size} samples each) ...", flush=True)
-    t_mc = time.perf_counter()
-    mc = test_monte_carlo(scn, spec, {"before": scn.gains, "after": res.gains}, test_seed,
-                          test_size, out)
-    mc_s = time.perf_counter() - t_mc
-    diag = None
-    if not args.no_grad_diagnostic:
-        print("gradient norm vs horizon (forward-mode sensitivities, one more compile) ...",
-              flush=True)
-        t_d = time.perf_counter()
-        diag = gradient_vs_horizon(scn, spec, {"before": scn.gains, "after": res.gains},
-                                   seed=args.seed)
-        diag["wall_s"] = time.perf_counter() - t_d
-        io.write_json(out / "grad_vs_horizon.json", diag)
-        plots.curves(diag["before"]["horizon_s"],
-                     {f"{k} tuning": diag[k]["grad_norm"] for k in ("before", "after")},
-                     out / "grad_vs_horizon.png", xlabel="horizon h [s]",
-                     ylabel="||dJ(h) / d log-gains||",
-                     title=f"Gradient norm vs horizon ({diag['samples']} training samples)",
-                     logy=True)
-    (out / "gains.toml").write_text(gains_toml(res.gains))
-    (out / "gains_random_search.toml").write_text(gains_toml(rs_gains))
-    summary = {"before": before, "after": after, "random_search": baseline,
-               "improvement_tracking_cost": before["tracking_cost_mean"]
-               / max(after["tracking_cost_mean"], 1e-300),
-               "test_monte_carlo": mc, "grad_vs_horizon": _horizon_summary(diag),
-               "timing": dict(res.timing, wall_s=wall, test_monte_carlo_s=mc_s),
-               "history": res.history,
-               "initial_gains": _gains_dict(scn.gains), "tuned_gains": _gains_dict(res.gains)}
-    io.write_json(out / "summary.json", summary)
-    it = np.arange(1, len(res.history["train"]) + 1)
-    plots.curves(it, {"train": res.history["train"], "validation": res.history["val"]},
-                 out / "loss.png", xlabel="iteration", ylabel="loss", title="Tuning loss",
-                 logy=True)
-    gtraj = {f"K_q{j + 1}": [h["K_q"][j] for h in res.history["gains"]]
-             for j in range(scn.model.dof)}
-    gtraj.update({"rho0": [h["rho"][0] for h in res.history["gains"]],
-                  "eps": [h["eps"] for h in res.history["gains"]]})
-    plots.curves(it, gtraj, out / "gains.png", xlabel="iteration", ylabel="value",
-                 title="Gain trajectories", logy=True)
-    print(f"test batch ({test_size} held-out samples): tracking cost "
-          f"{before['tracking_cost_mean']:.3g} -> {after['tracking_cost_mean']:.3g} "
-          f"({summary['improvement_tracking_cost']:.2f}x), "
-          f"peak torque {before['tau_peak_max_Nm']:.3g} -> {after['tau_peak_max_Nm']:.3g} N m, "
-          f"stopped {after['stopped']}; random search at equal rollouts: "
-          f"{baseline['tracking_cost_mean']:.3g}")
-    for k, r in mc.items():
-        print(f"test Monte Carlo, {k} tuning: median sup||z|| after T_s {r['z_sup_median']:.3g} "
-              f"(Theorem 1 bound {r['bound_at_Ts_median']:.3g}, inside {r['inside_bound']:.0%}), "
-              f"P(spec) {r['spec_probability']:.3g}, diverged {r['diverged']}")
-    if diag is not None:
-        hs = summary["grad_vs_horizon"]
-        print("gradient norm at T/2 -> T: " + ", ".join(
-            f"{k} {hs[k]['grad_norm_at_T_half']:.3g} -> {hs[k]['grad_norm_at_T']:.3g}"
-            for k in ("before", "after")))
-    print(f"wrote {out / 'gains.toml'} and summary.json, loss.png, gains.png, "
-          f"test_envelopes.png, grad_vs_horizon.png "
-          f"(compile {res.timing['compile_s']:.1f} s, run {res.timing['run_s']:.1f} s)")
-    return 0

@@ -37,16 +37,19 @@ from __future__ import annotations
 import dataclasses
 import time
 from dataclasses import dataclass, replace
-from pathlib import Path
+from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxrobust import dynamics, montecarlo, perturb, stats
+from jaxrobust import montecarlo, perturb, stats, uub
 from jaxrobust import rollout as ro
-from jaxrobust import scenario as S
+from jaxrobust.config import ConfigError
+
+if TYPE_CHECKING:
+    from jaxrobust.scenario import Scenario
 
 # metric -> (trace of it at the trace times, "after the transient" only)
 METRICS = {"z_sup": ("z", True), "e_p_max": ("e_p", True), "tau_peak": ("tau_max", False),
@@ -88,7 +91,7 @@ class SearchConfig:
         )
         for name, ok, allowed in checks:
             if not ok:
-                raise S.ConfigError(f"worstcase.{name} = {getattr(self, name)!r} is not "
+                raise ConfigError(f"worstcase.{name} = {getattr(self, name)!r} is not "
                                     f"allowed; expected {allowed}")
 
     @property
@@ -143,7 +146,7 @@ def smooth_max(y, mask, temperature):
     return m + T * jax.scipy.special.logsumexp((y - m) / T, where=mask)
 
 
-def evaluate_function(scn: S.Scenario, spec: perturb.Spec, sc: SearchConfig,
+def evaluate_function(scn: Scenario, spec: perturb.Spec, sc: SearchConfig,
                       checkpoint: bool = False):
     """``f(v, fixed, arrays) -> (surrogate, aux)`` for one sample: ``v`` the box variates,
     ``fixed`` the directions and noise key, ``arrays`` :func:`montecarlo.scenario_arrays`.
@@ -187,7 +190,7 @@ def _stack(trees):
     return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *trees)
 
 
-def search(scn: S.Scenario, spec: perturb.Spec, sc: SearchConfig = SearchConfig(), *,
+def search(scn: Scenario, spec: perturb.Spec, sc: SearchConfig = SearchConfig(), *,
            progress: bool = True, compiler_options=None) -> dict:
     """Run the worst-case search (module docstring). Returns a dict of NumPy results:
     ``history`` (``(iterations + 1, starts)`` true metric, score and status per start and
@@ -197,7 +200,7 @@ def search(scn: S.Scenario, spec: perturb.Spec, sc: SearchConfig = SearchConfig(
     try:
         perturb.check(spec, scn.model)
     except ValueError as e:
-        raise S.ConfigError(str(e)) from None
+        raise ConfigError(str(e)) from None
     arrays = montecarlo.scenario_arrays(scn)
     dtype = scn.init.q.dtype
     n, n_dist = scn.model.dof, scn.disturbance.amplitude.shape[1]
@@ -328,7 +331,8 @@ def search(scn: S.Scenario, spec: perturb.Spec, sc: SearchConfig = SearchConfig(
             "variates": v_b, "metrics": {k: float(x) for k, x in aux_b["metrics"].items()},
             "traces": {k: np.asarray(x) for k, x in aux_b["traces"].items()}}
     best["plant"], best["m1"], best["m2"] = _plant_and_eigen_bounds(scn, spec, v_b, sc.seed)
-    best["theorem"] = _theorem(scn, cfg, best)
+    best["theorem"] = uub.sample_theorem(scn, cfg, best["m1"], best["m2"],
+                                         best["metrics"]["z0"], best["traces"]["z"])
     return {"config": dataclasses.asdict(sc), "rollouts": sc.rollouts, "starts": labels,
             "history": hist, "random": {"metric": rand_metric, "score": rand_score,
                                         "status": rand_status, "n": R},
@@ -339,40 +343,16 @@ def search(scn: S.Scenario, spec: perturb.Spec, sc: SearchConfig = SearchConfig(
 
 def _plant_and_eigen_bounds(scn, spec, v, seed):
     """The worst plant's parameters and its ``m1, m2`` estimated as the Monte Carlo does
-    (start and ``N_RANDOM_CONFIGS`` random configurations; NumPy's eigensolver)."""
-    model = scn.model
+    (:func:`jaxrobust.uub.mass_samples`, :func:`~jaxrobust.uub.eigen_bounds`)."""
     vv = {k: jnp.asarray(x) for k, x in v.items()}
-    plant, _, init = perturb.apply(spec, vv, model, scn.disturbance, scn.init)
-    key = jax.random.PRNGKey(seed + 7919)
-    dtype = scn.init.q.dtype
-    q_rand = model.q_min[None] + (model.q_max - model.q_min)[None] * jax.random.uniform(
-        key, (montecarlo.N_RANDOM_CONFIGS, model.dof), dtype)
-    qs = jnp.concatenate([init.q[None], q_rand])
-    mass = np.asarray(jax.jit(jax.vmap(lambda q: dynamics.mass_matrix(plant, q)))(qs))
-    eig = np.linalg.eigvalsh(mass)
+    plant, _, init = perturb.apply(spec, vv, scn.model, scn.disturbance, scn.init)
+    mass = np.asarray(jax.jit(lambda p, q0: uub.mass_samples(p, scn.model, q0, seed))(
+        plant, init.q))
+    m1, m2 = uub.eigen_bounds(mass[None])
     params = {"mass": np.asarray(plant.mass), "com": np.asarray(plant.com),
               "inertia": np.asarray(plant.inertia), "armature": np.asarray(plant.armature),
               "payload_mass": np.asarray(plant.payload_mass)}
-    return params, float(eig[:, 0].min()), float(eig[:, -1].max())
-
-
-def _theorem(scn, cfg, best) -> dict:
-    """Theorem 1's bound for the worst plant: at ``T_s`` and pointwise over its trace
-    (``||e_p|| <= ||z_q||``, so it bounds ``e_p_max`` too)."""
-    g = scn.gains
-    d = {"m1": np.asarray([best["m1"]]), "m2": np.asarray([best["m2"]]),
-         "m_z0": np.asarray([best["metrics"]["z0"]]),
-         "trace_z": best["traces"]["z"][None]}
-    V0u = montecarlo._V0_upper(d, scn.controller.m)
-    b_Ts, b_inf, *_ = stats.theorem_bound(d["m1"], d["m2"], np.asarray(g.K_p), np.asarray(g.K_o),
-                                          np.asarray(g.K_q), float(g.eps), V0u, cfg.settle_time,
-                                          task_m=scn.controller.m)
-    t, b_t = montecarlo.bound_curve(scn, d, cfg)
-    inside_pw, ratio, first = montecarlo.pointwise_check(d["trace_z"], b_t, t, np.ones(1, bool))
-    return {"bound_at_Ts": float(b_Ts[0]), "bound_limit": float(b_inf[0]),
-            "bound_t": b_t[0], "inside_pointwise": bool(inside_pw[0]),
-            "pointwise_ratio_max": float(ratio[0]), "m1_m2": "estimated from the start and "
-            f"{montecarlo.N_RANDOM_CONFIGS} random configurations"}
+    return params, float(m1[0]), float(m2[0])
 
 
 def reference(metric: str, best: dict, scn) -> dict:
@@ -419,66 +399,3 @@ def summarise(res: dict, scn, spec) -> dict:
         out["search_over_random"] = best["score"] / float(np.max(rs))
     out["search_over_reference"] = best["score"] / out["reference"]["value"]
     return out
-
-
-def write_outputs(out, res: dict, scn, spec) -> dict:
-    """``summary.json``, ``worst_variates.npz``, ``worst_plant.json``, ``history.npz``,
-    ``worstcase_history.png``, ``worst_traces.png``."""
-    from jaxrobust import io, plots
-    out = Path(out)
-    summary = summarise(res, scn, spec)
-    best = res["best"]
-    io.write_npz(out / "worst_variates.npz", {f"v_{k}": v for k, v in best["variates"].items()
-                                             if k != "noise_key"}
-                 | {f"u_{k}": v for k, v in best["u"].items()})
-    io.write_json(out / "worst_plant.json", {
-        "variates": {k: np.asarray(v).tolist() for k, v in best["variates"].items()
-                     if k != "noise_key"},
-        "box_units": {k: np.asarray(v).tolist() for k, v in best["u"].items()},
-        "plant": {k: np.asarray(v).tolist() for k, v in best["plant"].items()},
-        "metrics": best["metrics"], "m1_estimate": best["m1"], "m2_estimate": best["m2"]})
-    io.write_npz(out / "history.npz", {f"history_{k}": v for k, v in res["history"].items()}
-                 | {f"random_{k}": np.asarray(v) for k, v in res["random"].items()})
-    m = res["config"]["metric"]
-    figs = {"history": plots.search_history(
-        res["history"]["score"], out / "worstcase_history.png",
-        random_max=summary["random"]["max"] if res["config"]["random_comparison"] else None,
-        random_n=summary["random"]["n"], reference=summary["reference"], ylabel=m,
-        title=f"Worst-case search: {m}, {len(res['starts'])} starts")}
-    tr = best["traces"]
-    figs["traces"] = plots.worst_case_traces(
-        tr, best["theorem"]["bound_t"], out / "worst_traces.png",
-        title=f"Worst plant found ({best['start_label']}, iteration {best['iteration']})")
-    summary["figures"] = {k: Path(v).name for k, v in figs.items()}
-    io.write_json(out / "summary.json", summary)
-    return summary
-
-
-def main(args, scn: S.Scenario) -> int:
-    """The ``jaxrobust worstcase`` command."""
-    if not (np.isfinite(args.uncertainty) and 0 <= args.uncertainty < 1):
-        raise S.ConfigError(f"--uncertainty = {args.uncertainty} is not allowed; expected "
-                            "0 <= u < 1")
-    try:
-        sc = SearchConfig(metric=args.metric, starts=args.starts, corners=args.corners,
-                          pool=args.pool if args.pool is not None else 2 * args.starts,
-                          iterations=args.iterations, lr=args.lr, surrogate=args.surrogate,
-                          temperature=args.temperature, seed=args.seed,
-                          random_comparison=not args.no_random)
-    except S.ConfigError as e:
-        raise S.ConfigError(str(e).replace("worstcase.", "--")) from None
-    spec = montecarlo.command_spec(scn, args.uncertainty, getattr(args, "plant_set", None))
-    out = Path(args.out)
-    print(f"worst-case search: {sc.metric} on {scn.model.name} ({scn.controller.task} task), "
-          f"{sc.starts} starts ({sc.corners} corners) x {sc.iterations} iterations, pool "
-          f"{sc.pool}, uncertainty {args.uncertainty:.0%}, {sc.rollouts} rollouts -> {out}",
-          flush=True)
-    res = search(scn, spec, sc, progress=not args.no_progress)
-    s = write_outputs(out, res, scn, spec)
-    line = (f"worst {sc.metric} found {s['search_max']:.6g} (starts' max {s['start_max']:.6g})")
-    if sc.random_comparison:
-        line += f"; random sampling max over {s['random']['n']} rollouts {s['random']['max']:.6g}"
-    line += f"; {s['reference']['name']}: {s['reference']['value']:.6g}"
-    print(line)
-    print(f"wrote {out / 'summary.json'}, worst_variates.npz, worst_plant.json and figures")
-    return 0

@@ -42,3 +42,15 @@ def configure_host(devices: int | None = None, environ=None) -> str:
     if extra:
         env["XLA_FLAGS"] = " ".join([flags, *extra]).strip()
     return env.get("XLA_FLAGS", "")
+
+
+def host_devices(environ=None) -> int:
+    """The host devices XLA:CPU will create, read from ``XLA_FLAGS`` (1 when unset)."""
+    flags = (os.environ if environ is None else environ).get("XLA_FLAGS", "")
+    for part in flags.split():
+        if part.startswith("--xla_force_host_platform_device_count="):
+            try:
+                return max(1, int(part.split("=", 1)[1]))
+            except ValueError:
+                return 1
+    return 1

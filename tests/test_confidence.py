@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from jaxrobust import montecarlo, stats
+from jaxrobust import montecarlo, report, stats, uub
 from jaxrobust import rollout as ro
 from jaxrobust import scenario as S
 
@@ -43,14 +43,14 @@ def make_data(cfg, n=8, seed=0):
 
 def test_a_stopped_sample_lowers_fraction_inside_bound(scn, cfg):
     data = make_data(cfg)
-    s0, _ = montecarlo.analyse(scn, data, cfg)
+    s0, _ = uub.analyse(scn, data, cfg)
     assert s0["uub"]["fraction_inside_bound"] == 1.0
     c0 = s0["claims"]["inside_bound_at_Ts"]
     assert (c0["k"], c0["n"]) == (8, 8)
     # Sample 3 stops (a joint left its range); its frozen metrics would still look inside.
     data["status"] = data["status"].copy()
     data["status"][3] = ro.JOINT_LIMIT
-    s1, per = montecarlo.analyse(scn, data, cfg)
+    s1, per = uub.analyse(scn, data, cfg)
     c1 = s1["claims"]["inside_bound_at_Ts"]
     assert (c1["k"], c1["n"]) == (7, 8)
     assert s1["uub"]["fraction_inside_bound"] == pytest.approx(7 / 8)
@@ -75,20 +75,20 @@ def test_a_stopped_sample_lowers_fraction_inside_bound(scn, cfg):
 
 def test_pointwise_check_fails_where_the_trace_crosses_bound_t_before_Ts(scn, cfg):
     data = make_data(cfg)
-    t, bound = montecarlo.bound_curve(scn, data, cfg)
+    t, bound = uub.bound_curve(scn, data, cfg)
     assert bound.shape == (8, cfg.n_trace)
     # bound(0) = sqrt(lambda2' / lambda1) ||z(0)|| >= ||z(0)||: the start is inside; at T_s
     # bound(t) is the bound of the test at T_s.
     assert np.all(bound[:, 0] >= data["m_z0"])
     k_s = int(np.argmin(np.abs(t - cfg.settle_time)))
     assert t[k_s] == pytest.approx(cfg.settle_time)
-    np.testing.assert_allclose(bound[:, k_s], montecarlo.analyse(scn, data, cfg)[1]["bound_Ts"],
+    np.testing.assert_allclose(bound[:, k_s], uub.analyse(scn, data, cfg)[1]["bound_Ts"],
                                rtol=1e-12)
     # Sample 5 crosses bound(t) at one trace time before T_s, and is small after T_s.
     j = int(np.flatnonzero(t < cfg.settle_time)[-2])
     data["trace_z"] = data["trace_z"].copy()
     data["trace_z"][5, j] = 1.5 * bound[5, j]
-    s, per = montecarlo.analyse(scn, data, cfg)
+    s, per = uub.analyse(scn, data, cfg)
     assert per["inside_bound"][5]  # the test at T_s does not see it
     assert not per["inside_bound_pointwise"][5]
     assert per["inside_bound_pointwise"].sum() == 7
@@ -102,10 +102,10 @@ def test_report_text_carries_intervals_and_says_m1_m2_are_estimates(scn, cfg, tm
     data = make_data(cfg, n=16)
     data["status"] = data["status"].copy()
     data["status"][0] = ro.NONFINITE
-    s, _ = montecarlo.analyse(scn, data, cfg)
+    s, _ = uub.analyse(scn, data, cfg)
     s.update(perturbation={"uncertainty": 0.2, "plant_set": "nominal"}, figures={},
              timing={"compile_s": 1.0, "run_s": 1.0, "samples_run": 16})
-    text = montecarlo.render_report(scn, s, cfg)
+    text = report.render_report(scn, s, cfg)
     assert "m1 >=" not in text and "estimate" in text
     assert "15/16 = 93.8% (95 % CI [" in text
     assert "stops or exceeds" in text and "the 1 stopped ones count as exceeding" in text
@@ -120,7 +120,7 @@ def test_sensitivity_says_which_correlations_are_distinguishable(scn, cfg):
     v = rng.uniform(-0.2, 0.2, (n, 6))
     data["v_mass"] = v
     data["m_z_sup"] = 1e-3 * (1 + 2 * v[:, 1] + 0.05 * rng.normal(size=n))
-    rows = {r["parameter"]: r for r in montecarlo.analyse(scn, data, cfg)[0]["sensitivity"]}
+    rows = {r["parameter"]: r for r in uub.analyse(scn, data, cfg)[0]["sensitivity"]}
     assert rows["mass_L2"]["significant_z_sup"] and rows["mass_L2"]["p_z_sup"] < 1e-3
     lo, hi = rows["mass_L2"]["ci95_z_sup"]
     assert 0 < lo < rows["mass_L2"]["spearman_z_sup"] < hi
@@ -147,12 +147,12 @@ def test_null_space_task_reports_e_N(cfg):
     data = make_data(cfg)
     data["m_e_N_max"] = np.full(8, 1e-4)
     data["m_e_N_max"][2] = 10.0  # above the bound and above ||z_q||
-    s, _ = montecarlo.analyse(scn, data, cfg)
+    s, _ = uub.analyse(scn, data, cfg)
     assert s["sub_task"]["null_space_dim"] == 3
     assert s["claims"]["e_N_inside_bound_at_Ts"]["k"] == 7
     assert s["claims"]["e_N_below_z_sup"]["k"] == 7
     s.update(perturbation={"uncertainty": 0.2, "plant_set": "nominal"}, figures={},
              timing={"compile_s": 1.0, "run_s": 1.0, "samples_run": 8})
-    assert "Sub-task error e_N" in montecarlo.render_report(scn, s, cfg)
+    assert "Sub-task error e_N" in report.render_report(scn, s, cfg)
     # The PUMA pose task has no null space: nothing to report.
-    assert "sub_task" not in montecarlo.analyse(S.load(overrides=OVERRIDES), data, cfg)[0]
+    assert "sub_task" not in uub.analyse(S.load(overrides=OVERRIDES), data, cfg)[0]

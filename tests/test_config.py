@@ -9,8 +9,8 @@ from conftest import assert_close
 
 from jaxrobust import config, controller, subtasks, trajectory, tune
 from jaxrobust import scenario as S
-from jaxrobust.robots.puma560 import Q_PAPER
 from jaxrobust.robots.panda import Q_READY
+from jaxrobust.robots.puma560 import Q_PAPER
 
 
 def test_config_imports_no_jax():

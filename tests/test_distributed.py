@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jaxrobust import cli, montecarlo
+from jaxrobust import cli, io, montecarlo
 
 ROOT = Path(__file__).resolve().parents[1]
 STUDY = ["--duration", "0.05", "--dt", "0.001", "--samples", "8", "--chunk", "2", "--seed", "5",
@@ -256,10 +256,10 @@ def test_half_written_chunks_are_never_results(tmp_path):
     raw = (chunks / "chunk_00001.npz").read_bytes()
     (chunks / "chunk_00001.npz").write_bytes(raw[: len(raw) - 10])  # truncated
     (chunks / ".chunk_00002.h-1.tmp").write_bytes(raw)  # a temporary file is no result
-    assert montecarlo._read_chunk(chunks, 0, 2, 5) is not None
-    assert montecarlo._read_chunk(chunks, 1, 2, 5) is None
-    assert montecarlo._read_chunk(chunks, 2, 3, 5) is None  # other indices than chunk 2's
-    m = montecarlo.merge(tmp_path, 5, 2)
+    assert io.read_chunk(chunks, 0, 2, 5) is not None
+    assert io.read_chunk(chunks, 1, 2, 5) is None
+    assert io.read_chunk(chunks, 2, 3, 5) is None  # other indices than chunk 2's
+    m = io.merge(tmp_path, 5, 2)
     np.testing.assert_array_equal(m["index"], [0, 1, 4])
     assert m["incomplete"]
 

@@ -6,15 +6,15 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxrobust import scenario as S
+from jaxrobust import config
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_paper_toml_is_the_builtin_default():
     doc = tomllib.loads((ROOT / "jaxrobust" / "scenarios" / "paper.toml").read_text())
-    assert set(doc) == set(S.PAPER) - set()
-    for sec, vals in S.PAPER.items():
+    assert set(doc) == set(config.PAPER) - set()
+    for sec, vals in config.PAPER.items():
         assert set(doc[sec]) == set(vals), sec
         for k, v in vals.items():
             if isinstance(v, (list, float, int)) and not isinstance(v, bool):
@@ -23,7 +23,7 @@ def test_paper_toml_is_the_builtin_default():
             else:
                 assert doc[sec][k] == v, f"{sec}.{k}"
     # Every documented key is in the schema and resolves without error.
-    S.resolve(doc)
+    config.resolve(doc)
 
 
 def test_readme_quickstart_has_two_command_lines():

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxrobust import montecarlo, perturb, stats
+from jaxrobust import io, montecarlo, perturb, report, stats, uub
 from jaxrobust import rollout as ro
 from jaxrobust import scenario as S
 
@@ -97,7 +97,7 @@ def test_run_resume_and_two_devices_agree_bit_for_bit(scn, spec, tmp_path):
     env = dict(os.environ, XLA_FLAGS=os.environ.get("XLA_FLAGS", "")
                + " --xla_force_host_platform_device_count=2")
     subprocess.run([sys.executable, "-c", code], check=True, env=env, timeout=600)
-    data3 = montecarlo.merge(out2, 6, 8)
+    data3 = io.merge(out2, 6, 8)
     for k in data:
         if k == "index" or k == "status" or k.startswith(("v_", "plant_", "payload")):
             # the draws, the perturbed plants and the status flags: bit for bit
@@ -115,9 +115,9 @@ def test_run_resume_and_two_devices_agree_bit_for_bit(scn, spec, tmp_path):
 def test_analysis_and_report(scn, spec, tmp_path):
     out = tmp_path / "rep"
     data, timing, cfg = montecarlo.run(scn, spec, 6, 11, out, chunk=4, progress=False)
-    summary, per = montecarlo.analyse(scn, data, cfg, spec_p=1e-3)
-    montecarlo.write_report(out, scn, spec, data, summary, per, cfg, timing, 11,
-                            worst_traces=False)
+    summary, per = uub.analyse(scn, data, cfg, spec_p=1e-3)
+    report.write_report(out, scn, spec, data, summary, per, cfg, timing, 11,
+                        worst_traces=False)
     for f in ("samples.npz", "samples.csv", "summary.json", "report.md", "envelopes.png",
               "ultimate_bound_histogram.png", "empirical_vs_theory.png", "sensitivity.png"):
         assert (out / f).is_file(), f

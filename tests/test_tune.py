@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from conftest import assert_close, fast_compiler_options, fast_jit
 
-from jaxrobust import perturb, tune
+from jaxrobust import perturb, report, stiffness, tune
 from jaxrobust import scenario as S
 
 # A short, smooth problem: 0.1 s at dt = 2.5e-4 with an initial position error so
@@ -108,7 +108,7 @@ def test_tuner_lowers_validation_loss_and_keeps_frozen(setup):
     assert float(res.gains.rho[1]) == 0.0 and float(res.gains.k) == float(scn.gains.k)
     np.testing.assert_array_equal(np.asarray(res.gains.weights), np.asarray(scn.gains.weights))
     # The written gains file is accepted by the scenario loader.
-    toml = tune.gains_toml(res.gains)
+    toml = report.gains_toml(res.gains)
     import tomllib
     g = tomllib.loads(toml)["gains"]
     S.load(overrides={**OVERRIDES, "gains": g})
@@ -118,10 +118,11 @@ def test_stiffness_penalty_zero_inside_rk4_region_and_pushes_rho_down():
     from dataclasses import replace as dc_replace
 
     scn = S.load()  # the paper's gains at dt = 2.5e-4: dt * rate = 2.52, inside RK4's region
-    lam = S.min_inertia(scn)
+    lam = stiffness.min_inertia(scn)
     obj = tune.Objective()
-    st = S.stiffness(scn)
-    assert abs(st["dt_times_rate"] - scn.rollout.dt * float(S.robust_rate(scn.gains, lam))) < 1e-9
+    st = stiffness.stiffness(scn)
+    rate = float(stiffness.robust_rate(scn.gains, lam))
+    assert abs(st["dt_times_rate"] - scn.rollout.dt * rate) < 1e-9
     assert float(tune.stiffness_penalty(scn.gains, lam, scn.rollout.dt, obj)) == 0.0
     stiff = dc_replace(scn.gains, rho=scn.gains.rho * 3.0)  # dt * rate ~ 22: past 2.785
     pen = float(tune.stiffness_penalty(stiff, lam, scn.rollout.dt, obj))

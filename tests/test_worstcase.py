@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from conftest import fast_compiler_options
 
-from jaxrobust import perturb, worstcase
+from jaxrobust import perturb, report, worstcase
 from jaxrobust import scenario as S
 
 OVERRIDES = {"simulation": {"duration": 0.05, "dt": 1e-3, "settle_time": 0.02}}
@@ -74,7 +74,7 @@ def test_search_increases_the_metric_over_its_starts(result):
 
 
 def test_outputs(result, scn, spec, tmp_path):
-    s = worstcase.write_outputs(tmp_path, result, scn, spec)
+    s = report.write_worstcase(tmp_path, result, scn, spec)
     for f in ("summary.json", "worst_variates.npz", "worst_plant.json", "history.npz",
               "worstcase_history.png", "worst_traces.png"):
         assert (tmp_path / f).is_file(), f

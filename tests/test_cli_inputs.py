@@ -1,0 +1,59 @@
+"""Bad command-line inputs exit 2 with one line naming the field, before anything compiles.
+
+``cli._build`` (the first step that compiles: the start pose's inverse kinematics, then
+the programs) is replaced by a trap, so a refusal that came after it would fail here."""
+
+import pytest
+
+from jaxrobust import budget, cli
+
+
+@pytest.fixture
+def no_build(monkeypatch):
+    def trap(*a, **k):
+        raise AssertionError("the scenario was built (and compiled) before the input was refused")
+    monkeypatch.setattr(cli, "_build", trap)
+
+
+def _refused(capsys, argv, *words):
+    assert cli.main(argv) == 2, argv
+    err = capsys.readouterr().err
+    assert "Traceback" not in err, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), err
+    for w in words:
+        assert w in err, (w, err)
+    return err
+
+
+@pytest.mark.parametrize("command", ["simulate", "selfmotion", "montecarlo", "merge", "tune",
+                                     "worstcase"])
+def test_out_naming_an_existing_file_exits_2(command, capsys, tmp_path, no_build):
+    f = tmp_path / "results.txt"
+    f.write_text("keep me")
+    _refused(capsys, [command, "--out", str(f)], "--out", "existing file", "folder")
+    _refused(capsys, [command, "--out", str(f / "sub")], "--out", "below the file")
+    assert f.read_text() == "keep me"
+
+
+@pytest.mark.parametrize("command", ["simulate", "selfmotion", "montecarlo", "tune",
+                                     "worstcase"])
+def test_duration_past_the_memory_is_refused_with_the_figure(command, capsys, tmp_path,
+                                                             no_build):
+    err = _refused(capsys, [command, "--duration", "1e9", "--out", str(tmp_path / "o")],
+                   "simulation.duration = 1e+09 s", "bytes of memory", "available",
+                   "allowed: simulation.duration <=")
+    assert not (tmp_path / "o").exists()
+    # The figure: simulate stores 1e11 trace points of 14 + 3 n + 8 = 40 numbers.
+    if command == "simulate":
+        assert "3.2e+13 bytes" in err, err
+
+
+def test_float32_step_count_and_a_run_that_fits(capsys, tmp_path, no_build):
+    _refused(capsys, ["simulate", "--float32", "--duration", "1e6", "--out", str(tmp_path)],
+             "simulation.duration", "int32", "allowed duration <")
+    # The paper's default run needs well under a megabyte of traces.
+    est = budget.rollout_bytes(n=6, n_steps=80000, trace_every=40, traces="full", batch=1,
+                               itemsize=8)
+    assert est["trace_points"] == 2000 and est["bytes"] < 1e6
+    budget.check({"duration": 20.0, "dt": 2.5e-4}, est, what="1 sample", itemsize=8)
