@@ -11,6 +11,7 @@ import csv
 import json
 import math
 import os
+import shutil
 import socket
 from pathlib import Path
 
@@ -136,6 +137,23 @@ def claim_manifest(out, manifest: dict, resume: bool) -> None:
     if diff:
         raise ConfigError(f"--resume: the run in {out} was made with other settings "
                           f"({'; '.join(diff)}; there vs now)")
+
+
+def claim_run_folder(out, manifest: dict, resume: bool) -> None:
+    """Create ``out`` and ``out/chunks/`` and claim ``out`` for this run
+    (:func:`claim_manifest`)."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    claim_manifest(out, manifest, resume)
+    (out / "chunks").mkdir(exist_ok=True)
+
+
+def fresh_folder(path) -> Path:
+    """``path`` emptied: an earlier run's folder there is removed (a new run starts clean)."""
+    path = Path(path)
+    if path.exists():
+        shutil.rmtree(path)
+    return path
 
 
 def read_manifest(out) -> dict:

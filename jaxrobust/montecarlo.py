@@ -248,9 +248,7 @@ def run(scn: S.Scenario, spec: perturb.Spec, n_samples: int, seed: int, out, *,
         distributed.agree(ns, manifest, pid, pcount, wait_timeout)
     if pid == 0:
         try:
-            out.mkdir(parents=True, exist_ok=True)
-            io.claim_manifest(out, manifest, resume)
-            chunks_dir.mkdir(exist_ok=True)
+            io.claim_run_folder(out, manifest, resume)
         except (ConfigError, OSError) as e:
             if multi:
                 distributed.refuse(ns, str(e), pcount)

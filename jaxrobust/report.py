@@ -15,7 +15,6 @@ Figures are drawn by :mod:`jaxrobust.plots`. The numbers come from the engines a
 from __future__ import annotations
 
 import dataclasses
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -320,9 +319,7 @@ def held_out_reports(scn, spec, gains: dict, seed: int, size: int, out) -> dict:
     groups, rows = {}, {}
     for label, g in gains.items():
         s = dataclasses.replace(scn, gains=g)
-        folder = out / f"test_{label}"
-        if folder.exists():
-            shutil.rmtree(folder)
+        folder = io.fresh_folder(out / f"test_{label}")
         data, timing, cfg = montecarlo.run(s, spec, size, seed, folder, chunk=size,
                                            progress=False)
         summary, per = uub.analyse(s, data, cfg)

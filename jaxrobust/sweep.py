@@ -13,12 +13,11 @@ Clopper-Pearson interval, peak torque and divergences. The scripts in
 
 from __future__ import annotations
 
-import shutil
 from pathlib import Path
 
 import numpy as np
 
-from jaxrobust import montecarlo, perturb, report, uub
+from jaxrobust import io, montecarlo, perturb, report, uub
 from jaxrobust import scenario as S
 
 
@@ -40,9 +39,7 @@ def run_sweep(name: str, points: list[dict], *, samples: int = 32, seed: int = 0
         scn = S.load(robot=robot, overrides=conf)
         spec = perturb.Spec(uncertainty=pt.get("uncertainty", uncertainty),
                             **pt.get("spec", {}))
-        folder = out / name / f"point_{k:02d}"
-        if folder.exists():
-            shutil.rmtree(folder)
+        folder = io.fresh_folder(out / name / f"point_{k:02d}")
         if progress:
             print(f"[{name}] point {k + 1}/{len(points)}: {pt['label']}", flush=True)
         data, timing, cfg = montecarlo.run(scn, spec, samples, seed, folder, chunk=chunk,

@@ -2,7 +2,7 @@
 
 from _cli import parse
 
-from jaxrobust.scenario import PAPER
+from jaxrobust.config import PAPER
 from jaxrobust.sweep import plot_bounds, run_sweep
 
 args = parse(__doc__)

@@ -5,7 +5,7 @@ from pathlib import Path
 from _cli import parse
 
 from jaxrobust import plots
-from jaxrobust.scenario import panda_joint3_start
+from jaxrobust.config import panda_joint3_start
 from jaxrobust.sweep import run_sweep
 
 args = parse(__doc__, samples=16)

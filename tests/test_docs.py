@@ -33,3 +33,37 @@ def test_readme_quickstart_has_two_command_lines():
     lines = [l for l in block.splitlines() if l.strip() and not l.startswith("#")]
     assert len(lines) == 2
     assert "jaxrobust montecarlo" in lines[0] and "pytest" in lines[1]
+
+
+def _section(name: str) -> str:
+    text = (ROOT / "README.md").read_text()
+    m = re.search(rf"^##\s+{re.escape(name)}\s*$(.*?)(?=^##\s|\Z)", text, re.M | re.S)
+    assert m, name
+    return m.group(1)
+
+
+def test_readme_python_api_examples_run(tmp_path, monkeypatch):
+    """The README's five Python API calls, executed in order in one namespace (as a script
+    would), in a scratch folder; the run folder they write reads back."""
+    blocks = re.findall(r"```python\s*\n(.*?)```", _section("Python API"), re.S)
+    assert len(blocks) == 5
+    for call in ("load_scenario", "scn.run()", "run_monte_carlo", "tune_gains", "read_results"):
+        assert sum(call in b for b in blocks) == 1, call
+    monkeypatch.chdir(tmp_path)
+    ns: dict = {}
+    for i, code in enumerate(blocks):
+        exec(compile(code, f"README.md Python API example {i + 1}", "exec"), ns)
+    run = ns["run"]
+    assert run["samples"]["m_z_sup"].shape == (4,)
+    assert (tmp_path / "runs" / "api_mc" / "report.md").is_file()
+
+
+def test_public_surface_is_stated_and_lazy():
+    import subprocess
+    import sys
+
+    import jaxrobust
+    for name in jaxrobust.__all__:
+        assert getattr(jaxrobust, name) is not None, name
+    code = "import sys, jaxrobust; assert 'jax' not in sys.modules"
+    subprocess.run([sys.executable, "-c", code], check=True)
