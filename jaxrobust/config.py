@@ -322,7 +322,10 @@ def resolve(overrides: dict | None = None, robot: str | None = None) -> dict:
             f"simulation.settle_time = {sim['settle_time']} must be < simulation.duration = "
             f"{sim['duration']}")
     if sim["duration"] < sim["dt"] * sim["trace_every"]:
-        raise ConfigError("simulation.duration must be >= simulation.dt * simulation.trace_every")
+        raise ConfigError(
+            f"simulation.duration = {sim['duration']:g} s is not allowed; expected >= "
+            f"simulation.dt * simulation.trace_every = {sim['dt'] * sim['trace_every']:g} s "
+            "(one trace interval)")
     ob = checked["obstacles"]
     if len(ob["centers"]) != len(ob["radii"]):
         raise ConfigError("obstacles.centers and obstacles.radii must have the same length")
