@@ -72,7 +72,8 @@ def _program(case, batch, n_devices):
     dtype = {"float64": np.float64, "float32": np.float32}[case["dtype"]]
     dt = 1e-3
     scn = scenario.load(dtype=dtype, overrides={"simulation": {
-        "duration": case["steps"] * dt, "dt": dt, "control": case["control"]}})
+        "duration": case["steps"] * dt, "dt": dt, "control": case["control"],
+        "trace_every": 1}})  # the Monte Carlo program decimates its own traces
     spec = montecarlo.command_spec(scn, 0.2)
     devices = jax.local_devices()[:n_devices if batch % n_devices == 0 else 1]
     f, sharding = montecarlo.batch_function(scn, spec, 0, devices)
