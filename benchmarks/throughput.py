@@ -114,7 +114,7 @@ def measure_case(case, repeats, n_devices):
                 compile_cpu_s=c2 - c1, runs_s=runs, best_s=best,
                 n_steps=rcfg.n_steps, sample_steps_per_s=B * rcfg.n_steps / best,
                 flops_program=_flops(compiled),
-                ok_fraction=float(np.mean((status & 7) == 0)))
+                ok_fraction=float(np.mean((status & rcfg.stop_mask) == 0)))
 
 
 def worker(spec):

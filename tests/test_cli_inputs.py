@@ -3,6 +3,7 @@
 ``cli._build`` (the first step that compiles: the start pose's inverse kinematics, then
 the programs) is replaced by a trap, so a refusal that came after it would fail here."""
 
+import jax
 import pytest
 
 from jaxrobust import budget, cli
@@ -50,8 +51,11 @@ def test_duration_past_the_memory_is_refused_with_the_figure(command, capsys, tm
 
 
 def test_float32_step_count_and_a_run_that_fits(capsys, tmp_path, no_build):
-    _refused(capsys, ["simulate", "--float32", "--duration", "1e6", "--out", str(tmp_path)],
-             "simulation.duration", "int32", "allowed duration <")
+    try:
+        _refused(capsys, ["simulate", "--float32", "--duration", "1e6", "--out", str(tmp_path)],
+                 "simulation.duration", "int32", "allowed duration <")
+    finally:  # cli.main switched x64 off for --float32; the session's other tests need it
+        jax.config.update("jax_enable_x64", True)
     # The paper's default run needs well under a megabyte of traces.
     est = budget.rollout_bytes(n=6, n_steps=80000, trace_every=40, traces="full", batch=1,
                                itemsize=8)
