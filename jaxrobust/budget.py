@@ -30,7 +30,7 @@ def trace_numbers(traces: str, n: int) -> int:
     """Numbers stored per trace point and sample: ``"none"`` still keeps the kinematic
     health (2), ``"scalars"`` 12 norms and integrals more, ``"full"`` also ``q, qd, tau``
     (``3 n``), ``e_p, e_phi`` (7) and ``V``."""
-    return {"none": 2, "scalars": 14, "full": 14 + 3 * n + 8}[traces]
+    return {"none": 2, "scalars": 14, "vectors": 14 + n + 7, "full": 14 + 3 * n + 8}[traces]
 
 
 def carry_numbers(n: int) -> int:

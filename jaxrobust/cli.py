@@ -65,8 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "akb: Armstrong, Khatib & Burdick 1986, PUMA 560 only)")
     s.add_argument("--no-progress", action="store_true")
     s.add_argument("--no-worst-traces", action="store_true",
-                   help="skip re-running the worst sample with full traces for its figures "
-                        "(one more compile)")
+                   help="skip the worst sample's error and torque figures")
     d = s.add_argument_group(
         "several processes (jax.distributed)",
         "each process runs its share of the chunks on its local devices into the shared "
@@ -87,7 +86,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default="runs/montecarlo",
                    help="the run's folder (default runs/montecarlo)")
     s.add_argument("--no-worst-traces", action="store_true",
-                   help="skip re-running the worst sample with full traces")
+                   help="skip the worst sample's error and torque figures")
     s = sub.add_parser("worstcase", help="worst-case search over the Monte Carlo's "
                        "perturbation box (projected gradient ascent through the rollout)")
     _common(s, "runs/worstcase")

@@ -217,7 +217,8 @@ def merge(out, n_samples: int, chunk: int) -> dict:
         return {}
     merged = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     order = np.argsort(merged["index"], kind="stable")
-    merged = {k: v[order] for k, v in merged.items()}
+    # worst_*: one entry per chunk (its worst sample's vector traces), not per sample.
+    merged = {k: v if k.startswith("worst_") else v[order] for k, v in merged.items()}
     have = len(merged["index"])
     if have != n_samples:
         merged["incomplete"] = np.asarray(True)

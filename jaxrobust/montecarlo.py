@@ -67,9 +67,40 @@ def trace_every(duration: float, dt: float) -> int:
 
 
 def mc_rollout_config(scn: S.Scenario) -> ro.RolloutConfig:
-    """The scenario's rollout with scalar traces at about ``TRACE_POINTS`` points."""
-    return replace(scn.rollout, traces="scalars",
+    """The scenario's rollout with traces at about ``TRACE_POINTS`` points: the scalar
+    ones for every sample, the vectors (``tau``, ``e_p``, ``e_phi``) for each chunk's
+    worst sample only (:func:`keep_worst`)."""
+    return replace(scn.rollout, traces="vectors",
                    trace_every=trace_every(scn.rollout.duration, scn.rollout.dt))
+
+
+WORST_TRACES = ("tau", "e_p_vec", "e_phi_vec")  # kept for each chunk's worst sample
+
+
+def keep_worst(part: dict, stop_mask: int) -> dict:
+    """Replace a chunk's vector traces (``trace_tau`` ...) by those of its worst sample:
+    the largest ``sup ||z_q||`` among the samples no ``stop_on`` event stopped
+    (``worst_index = -1`` and NaN traces where every sample stopped). The report
+    draws the run's worst sample from these (one per chunk): no second program."""
+    ok = (part["status"] & stop_mask) == 0
+    score = np.where(ok, part["m_z_sup"], -np.inf)
+    j = int(np.argmax(score))
+    for name in WORST_TRACES:
+        tr = part.pop(f"trace_{name}")
+        part[f"worst_{name}"] = (tr[j] if ok[j] else np.full_like(tr[j], np.nan))[None]
+    part["worst_index"] = np.asarray([part["index"][j] if ok[j] else -1])
+    return part
+
+
+def worst_sample_traces(data: dict, cfg: ro.RolloutConfig, index: int) -> dict | None:
+    """The vector traces of sample ``index`` if it was its chunk's worst (it is, for the
+    run's worst sample), as ``{"t", "tau", "e_p_vec", "e_phi_vec"}``; else ``None``."""
+    where = np.flatnonzero(np.asarray(data.get("worst_index", [])) == index)
+    if not len(where):
+        return None
+    tr = {name: data[f"worst_{name}"][where[0]] for name in WORST_TRACES}
+    tr["t"] = np.arange(cfg.n_trace) * cfg.trace_every * cfg.dt
+    return tr
 
 
 def scenario_arrays(scn: S.Scenario) -> dict:
@@ -99,6 +130,7 @@ def sample_function(scn: S.Scenario, spec: perturb.Spec, seed: int):
         out.update(status=res.status, mass_matrices=mass,
                    trace_e_p=res.traces["e_p"], trace_e_eps=res.traces["e_eps"],
                    trace_z=res.traces["z"], trace_ratio29=res.traces["ratio29"],
+                   **{f"trace_{k}": res.traces[k] for k in WORST_TRACES},
                    plant_mass=plant.mass, plant_inertia=plant.inertia,
                    payload=plant.payload_mass)
         for k, x in v.items():
@@ -293,7 +325,7 @@ def run(scn: S.Scenario, spec: perturb.Spec, n_samples: int, seed: int, out, *,
         part = {key: np.asarray(val)[valid] for key, val in res.items()}
         part["m1"], part["m2"] = uub.eigen_bounds(part.pop("mass_matrices"))
         part["index"] = idx[valid]
-        io.write_chunk(chunks_dir, k, part)
+        io.write_chunk(chunks_dir, k, keep_worst(part, cfg.stop_mask))
         timing["samples_run"] += int(valid.sum())
         bar.update(int(valid.sum()))
         _fault_point(n_written)
@@ -409,14 +441,5 @@ def command_spec(scn: S.Scenario, uncertainty: float, plant_set: str | None = No
         raise ConfigError(str(e)) from None
     return spec
 
-
-def worst_sample_traces(scn, spec, seed, index: int) -> dict:
-    """Full traces of one sample (re-run alone: the same ``(seed, i)`` gives the same plant)."""
-    v, plant, dist, init = perturb.draw(spec, seed, index, scn.model, scn.disturbance, scn.init)
-    cfg = replace(mc_rollout_config(scn), traces="full")
-    res = S.run_rollout(dict(plant=plant, model=scn.model, gains=scn.gains, traj=scn.trajectory,
-                             disturbance=dist, init=init), cfg, scn.controller, scn.noise,
-                        scn.obstacles, key=v["noise_key"])
-    return {k: np.asarray(x) for k, x in res.traces.items()}
 
 

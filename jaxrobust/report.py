@@ -1,8 +1,8 @@
 """Reports: every file a command writes besides the Monte Carlo's chunks (:mod:`jaxrobust.io`).
 
 * Monte Carlo: :func:`write_report` (``samples.npz``, ``samples.csv``,
-  ``envelopes.npz``, ``summary.json``, ``report.md`` and figures; the worst sample
-  re-run with full traces, :func:`write_worst_sample`), :func:`render_report`;
+  ``envelopes.npz``, ``summary.json``, ``report.md`` and figures; the worst sample's
+  traces, kept by the batch program, :func:`write_worst_sample`), :func:`render_report`;
 * ``simulate`` / ``selfmotion``: :func:`write_simulation`, :func:`write_self_motion`;
 * ``tune``: :func:`write_tune`, :func:`gains_toml`, :func:`held_out_reports` (the
   held-out test batch through the Monte Carlo engine, one report per gain set);
@@ -39,13 +39,13 @@ def write_report(out, scn, spec, data, summary, per, cfg, timing, seed,
     """``samples.npz``, ``samples.csv``, ``summary.json``, figures and ``report.md`` of a
     Monte Carlo run (``summary, per``: :func:`jaxrobust.uub.analyse`).
 
-    ``worst_traces``: re-run the worst sample alone with full traces for its figures
-    (:func:`write_worst_sample`, one more compile)."""
+    ``worst_traces``: the worst sample's error and torque figures
+    (:func:`write_worst_sample`, from the traces the batch program kept)."""
     from jaxrobust import plots
     out = Path(out)
     table = per_sample_table(data, per)
     io.write_csv(out / "samples.csv", table)
-    npz = {k: v for k, v in data.items() if not k.startswith("trace_")}
+    npz = {k: v for k, v in data.items() if not k.startswith(("trace_", "worst_"))}
     npz.update({k: v for k, v in per.items()})
     io.write_npz(out / "samples.npz", npz)
     t, series = envelope_series(scn, data, cfg)
@@ -78,7 +78,7 @@ def write_report(out, scn, spec, data, summary, per, cfg, timing, seed,
         worst = int(data["index"][ok][np.argmax(data["m_z_sup"][ok])])
         summary["worst_sample"] = worst
     if ok.any() and worst_traces:
-        figs.update(write_worst_sample(out, scn, spec, seed, summary["worst_sample"]))
+        figs.update(write_worst_sample(out, scn, data, cfg, summary["worst_sample"]))
     sens = summary["sensitivity"][:12]
     if sens:
         figs["sensitivity"] = plots.bars([r["parameter"] for r in sens],
@@ -94,12 +94,16 @@ def write_report(out, scn, spec, data, summary, per, cfg, timing, seed,
     return list(figs.values())
 
 
-def write_worst_sample(out, scn, spec, seed: int, worst: int) -> dict:
-    """Sample ``worst`` re-run alone with full traces
-    (:func:`jaxrobust.montecarlo.worst_sample_traces`): its error and torque figures."""
+def write_worst_sample(out, scn, data: dict, cfg, worst: int) -> dict:
+    """Sample ``worst``'s error and torque figures, from the vector traces the batch
+    program kept for each chunk's worst sample
+    (:func:`jaxrobust.montecarlo.worst_sample_traces`); none if it has none (a run
+    folder written before they were kept)."""
     from jaxrobust import plots
     out = Path(out)
-    tr = montecarlo.worst_sample_traces(scn, spec, seed, worst)
+    tr = montecarlo.worst_sample_traces(data, cfg, worst)
+    if tr is None:
+        return {}
     figs = {"worst_position": plots.position_errors(
         tr, out / "worst_position_errors.png", title=f"Worst sample #{worst}: position errors")}
     if scn.controller.m == 6:

@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import assert_close
 
 from jaxrobust import io, montecarlo, perturb, report, stats, uub
 from jaxrobust import rollout as ro
@@ -98,7 +99,12 @@ def test_run_resume_and_two_devices_agree_bit_for_bit(scn, spec, tmp_path):
                + " --xla_force_host_platform_device_count=2")
     subprocess.run([sys.executable, "-c", code], check=True, env=env, timeout=600)
     data3 = io.merge(out2, 6, 8)
-    for k in data:
+    # worst_*: one entry per chunk, so they depend on the chunking; the run's worst
+    # sample is in both, with the same traces.
+    w = int(np.argmax(data["m_z_sup"]))
+    assert_close(montecarlo.worst_sample_traces(data3, cfg, w),
+                 montecarlo.worst_sample_traces(data, cfg, w), tol=(1e-10, 1e-12))
+    for k in (k for k in data if not k.startswith("worst_")):
         if k == "index" or k == "status" or k.startswith(("v_", "plant_", "payload")):
             # the draws, the perturbed plants and the status flags: bit for bit
             np.testing.assert_array_equal(data[k], data3[k], err_msg=k)
@@ -116,11 +122,23 @@ def test_analysis_and_report(scn, spec, tmp_path):
     out = tmp_path / "rep"
     data, timing, cfg = montecarlo.run(scn, spec, 6, 11, out, chunk=4, progress=False)
     summary, per = uub.analyse(scn, data, cfg, spec_p=1e-3)
-    report.write_report(out, scn, spec, data, summary, per, cfg, timing, 11,
-                        worst_traces=False)
+    report.write_report(out, scn, spec, data, summary, per, cfg, timing, 11)
     for f in ("samples.npz", "samples.csv", "summary.json", "report.md", "envelopes.png",
-              "ultimate_bound_histogram.png", "empirical_vs_theory.png", "sensitivity.png"):
+              "ultimate_bound_histogram.png", "empirical_vs_theory.png", "sensitivity.png",
+              "worst_position_errors.png", "worst_orientation_errors.png", "worst_torques.png"):
         assert (out / f).is_file(), f
+    # The worst sample's vector traces come from the batch program (each chunk keeps its
+    # worst non-stopped sample's): the run's worst is among them, and its vectors have the
+    # norms of its scalar traces.
+    worst = int(np.argmax(data["m_z_sup"]))
+    assert summary["worst_sample"] == worst and worst in data["worst_index"]
+    assert data["worst_index"].shape == (2,)  # 6 samples in two chunks of 3
+    tr = montecarlo.worst_sample_traces(data, cfg, worst)
+    np.testing.assert_allclose(np.linalg.norm(tr["e_p_vec"], axis=-1), data["trace_e_p"][worst],
+                               rtol=1e-13, atol=1e-300)
+    np.testing.assert_allclose(np.linalg.norm(tr["e_phi_vec"][:, 1:], axis=-1),
+                               data["trace_e_eps"][worst], rtol=1e-13, atol=1e-300)
+    assert tr["tau"].shape == (cfg.n_trace, 6) and np.ptp(tr["tau"]) > 0
     npz = np.load(out / "samples.npz", allow_pickle=False)
     assert npz["m_z_sup"].shape == (6,)
     s = json.loads((out / "summary.json").read_text())
@@ -135,13 +153,15 @@ def test_diverged_samples_are_data_not_errors(scn, spec, tmp_path):
     # Absurd feedback gains (traced arrays: the compiled batch is reused) blow the loop up.
     from dataclasses import replace
     bad = replace(scn, gains=replace(scn.gains, K_q=scn.gains.K_q * 1e9))
-    data, _, cfg = montecarlo.run(bad, spec, 4, 11, tmp_path / "div", chunk=4, progress=False)
+    data, _, cfg = montecarlo.run(bad, spec, 6, 11, tmp_path / "div", chunk=4, progress=False)
     # Each sample is stopped by the first event that the stop_on mask names (the run goes on):
     # with these gains a joint leaves its range, or the state turns non-finite, within 60 ms.
     assert np.all((data["status"] & cfg.stop_mask) != 0)
     assert np.all((data["status"] & (ro.NONFINITE | ro.JOINT_LIMIT)) != 0)
     assert np.all(np.isfinite(data["m_e_p_rms"]))
     assert np.all(np.isfinite(data["m_t_fail"])) and np.all(data["m_t_fail"] <= 0.06 + 1e-9)
+    # No chunk has a worst sample that ran to the end: none is kept for the figures.
+    assert np.all(data["worst_index"] == -1) and np.all(np.isnan(data["worst_tau"]))
 
 
 def test_clopper_pearson_known_values():
