@@ -224,6 +224,56 @@ def value_and_grad(loss, mask: Params, mode: str = "reverse"):
     return vg
 
 
+PROGRAM_KINDS = ("loss", "reverse", "forward")
+_PROGRAMS: dict = {}
+
+
+def program(kind: str, scn: Scenario, obj: Objective, cfg: ro.RolloutConfig, batch: Batch,
+            mask: Params | None = None, compiler_options: dict | None = None):
+    """A compiled tuning program, built once per (kind, scenario, objective, rollout
+    config, batch size, options) and shared by :func:`tune`, :func:`random_search`,
+    :func:`evaluate`, the benchmarks and the tests:
+
+    * ``"loss"``: ``f(p, base, mask, batch) -> (loss, (J, metrics, status))``;
+    * ``"reverse"``: ``f(p, base, mask, batch) -> ((loss, aux), grad)`` by reverse mode
+      (the RK4 step checkpointed if ``cfg.checkpoint``);
+    * ``"forward"``: the same by forward mode. Its tangent basis is the tuned entries of
+      ``mask``, so ``mask`` is fixed in the program (and part of the key); elsewhere the
+      base gains and the mask are arguments: evaluating other gains, or freezing other
+      parameters, reuses the program.
+    """
+    if kind not in PROGRAM_KINDS:
+        raise ConfigError(f"program kind {kind!r} is not allowed; expected one of "
+                          f"{PROGRAM_KINDS}")
+    if kind == "loss":
+        cfg = dataclasses.replace(cfg, checkpoint=False)  # no backward pass to bound
+    size = int(np.shape(batch.keys)[0])
+    fixed = None if kind != "forward" else tuple(
+        tuple(np.ravel(np.asarray(m)).tolist()) for m in mask)
+    opts = tuple(sorted((compiler_options or {}).items()))
+    key = (kind, id(scn), obj, cfg, size, fixed, opts)
+    if key in _PROGRAMS:
+        return _PROGRAMS[key][1]
+
+    if kind == "forward":
+        def f(p, base, mask_, b):
+            loss = loss_function(scn, base, mask, obj, cfg)
+            return value_and_grad(loss, mask, "forward")(p, b)
+    elif kind == "reverse":
+        def f(p, base, mask_, b):
+            return value_and_grad(loss_function(scn, base, mask_, obj, cfg), mask_,
+                                  "reverse")(p, b)
+    else:
+        def f(p, base, mask_, b):
+            return loss_function(scn, base, mask_, obj, cfg)(p, b)
+
+    example_mask = masks(scn.gains) if mask is None else mask
+    compiled = jax.jit(f, compiler_options=compiler_options).lower(
+        from_gains(scn.gains), scn.gains, example_mask, batch).compile()
+    _PROGRAMS[key] = (scn, compiled)  # holding scn keeps its id unique
+    return compiled
+
+
 def forward_jacobian(f, p: Params, mask: Params):
     """``(f(p), df/dp, aux)`` for ``f(p) -> (value, aux)`` by forward mode: one ``jvp``
     per tuned entry of ``p`` (where ``mask`` is 1), one after another. ``df/dp`` is a ``Params``
@@ -326,10 +376,12 @@ class TuneResult(NamedTuple):
 def tune(scn: Scenario, spec: perturb.Spec, *, iterations: int = 40, batch: int = 16,
          val_batch: int | None = None, seed: int = 0, lr: float = 0.05,
          freeze=DEFAULT_FROZEN, obj: Objective = Objective(), patience: int = 10,
-         gradient: str = "reverse", progress: bool = True) -> TuneResult:
+         gradient: str = "reverse", progress: bool = True,
+         compiler_options: dict | None = None) -> TuneResult:
     """Adam on the log-gains over a training batch, early-stopped on a validation batch.
     ``gradient``: ``"reverse"`` (default, as the CLI) or ``"forward"`` mode
-    (:func:`value_and_grad`)."""
+    (:func:`value_and_grad`). The gradient and the validation loss are the shared
+    :func:`program` s; the optimiser's update is a small program of its own."""
     if iterations < 1 or batch < 1:
         raise ConfigError("iterations and batch must be integers >= 1")
     cfg = dataclasses.replace(scn.rollout, traces="none", checkpoint=gradient == "reverse")
@@ -337,24 +389,30 @@ def tune(scn: Scenario, spec: perturb.Spec, *, iterations: int = 40, batch: int 
     mask = masks(base, freeze)
     train = make_batch(scn, spec, seed, batch)
     val = make_batch(scn, spec, seed + 1, val_batch or batch)
-    loss = loss_function(scn, base, mask, obj, cfg)
-    vg = value_and_grad(loss, mask, gradient)
+    if gradient not in GRADIENT_MODES:
+        raise ConfigError(f"gradient mode {gradient!r} is not allowed; expected one of "
+                          f"{GRADIENT_MODES}")
     sched = optax.cosine_decay_schedule(lr, iterations, alpha=0.1)
     opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(sched))
     p = from_gains(base)
     state = opt.init(p)
+    t0 = time.perf_counter()
+    vg = program(gradient, scn, obj, cfg, train, mask, compiler_options)
+    val_loss = program("loss", scn, obj, cfg, val, compiler_options=compiler_options)
 
     @jax.jit
-    def step(p, state, batch):
-        (value, aux), g = vg(p, batch)
+    def update(p, state, g):
         upd, state = opt.update(g, state, p)
-        gnorm = optax.tree.norm(g)
-        return optax.apply_updates(p, upd), state, value, gnorm
+        return optax.apply_updates(p, upd), state, optax.tree.norm(g)
 
-    val_loss = jax.jit(lambda p, b: loss(p, b)[0])
-    t0 = time.perf_counter()
-    compiled_step = step.lower(p, state, train).compile()
-    compiled_val = val_loss.lower(p, val).compile()
+    def compiled_step(p, state, batch):
+        (value, _), g = vg(p, base, mask, batch)
+        p, state, gnorm = update(p, state, g)
+        return p, state, value, gnorm
+
+    def compiled_val(p, b):
+        return val_loss(p, base, mask, b)[0]
+
     compile_s = time.perf_counter() - t0
     hist = {"train": [], "val": [], "grad_norm": [], "gains": []}
     best = (float(compiled_val(p, val)), p, 0)
@@ -405,14 +463,16 @@ def _bar_update(bar, it, train, val):
 
 def random_search(scn: Scenario, spec: perturb.Spec, rollouts: int, *, batch: int = 16,
                   seed: int = 0, sigma: float = 0.3, freeze=DEFAULT_FROZEN,
-                  obj: Objective = Objective()) -> tuple[ctl.Gains, list]:
+                  obj: Objective = Objective(),
+                  compiler_options: dict | None = None) -> tuple[ctl.Gains, list]:
     """Gradient-free baseline: ``(1 + 1)``-style random search in log space on the same
     training batch, ``rollouts`` rollouts in all (``rollouts // batch`` candidates)."""
     cfg = dataclasses.replace(scn.rollout, traces="none")
     base = scn.gains
     mask = masks(base, freeze)
     train = make_batch(scn, spec, seed, batch)
-    loss = jax.jit(lambda p, b: loss_function(scn, base, mask, obj, cfg)(p, b)[0])
+    prog = program("loss", scn, obj, cfg, train, compiler_options=compiler_options)
+    loss = lambda p, b: prog(p, base, mask, b)[0]
     p = from_gains(base)
     best = float(loss(p, train))
     hist = [best]
@@ -433,14 +493,15 @@ def random_search(scn: Scenario, spec: perturb.Spec, rollouts: int, *, batch: in
 
 
 def evaluate(scn: Scenario, spec: perturb.Spec, gains: ctl.Gains, seed: int, size: int,
-             obj: Objective = Objective()) -> dict:
+             obj: Objective = Objective(), compiler_options: dict | None = None) -> dict:
     """Mean cost and metrics of ``gains`` on a batch (the held-out test batch)."""
     cfg = dataclasses.replace(scn.rollout, traces="none")
     base = gains
     mask = masks(gains, FIELDS)  # everything frozen: evaluate ``gains`` as they are
     b = make_batch(scn, spec, seed, size)
-    value, (J, m, status) = jax.jit(loss_function(scn, base, mask, obj, cfg))(
-        from_gains(gains), b)
+    value, (J, m, status) = program("loss", scn, obj, cfg, b,
+                                    compiler_options=compiler_options)(
+        from_gains(gains), base, mask, b)
     stopped = (np.asarray(status) & cfg.stop_mask) != 0
     return {
         "loss": float(value), "cost_mean": float(np.mean(np.asarray(J))),

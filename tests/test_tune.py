@@ -17,20 +17,31 @@ OVERRIDES = {"simulation": {"duration": 0.1, "dt": 2.5e-4, "settle_time": 0.05},
              "initial": {"position_offset": [0.01, -0.01, 0.005]}}
 
 
+def _cfg(scn):
+    """The rollout the tuner runs (reverse mode: the RK4 step checkpointed)."""
+    return dataclasses.replace(scn.rollout, traces="none", checkpoint=True)
+
+
+def _program(kind, scn, batch, mask=None):
+    """The tuner's own shared program (:func:`jaxrobust.tune.program`), fast-compiled."""
+    return tune.program(kind, scn, tune.Objective(), _cfg(scn), batch, mask,
+                        fast_compiler_options())
+
+
 @pytest.fixture(scope="module")
 def reverse_grad(setup):
-    """The tuner's reverse-mode ``((loss, aux), grad)`` at gains (51), compiled once."""
-    scn, _, mask, loss, batch = setup
-    return fast_jit(tune.value_and_grad(loss, mask, "reverse"))(tune.from_gains(scn.gains), batch)
+    """The tuner's reverse-mode ``((loss, aux), grad)`` at gains (51), compiled once (and
+    reused by the tuner's own run below)."""
+    scn, _, mask, _, batch = setup
+    return _program("reverse", scn, batch)(tune.from_gains(scn.gains), scn.gains, mask, batch)
 
 
 @pytest.fixture(scope="module")
 def setup():
     scn = S.load(overrides=OVERRIDES)
     spec = perturb.Spec(uncertainty=0.2)
-    cfg = dataclasses.replace(scn.rollout, traces="none", checkpoint=True)
     mask = tune.masks(scn.gains)
-    loss = tune.loss_function(scn, scn.gains, mask, tune.Objective(), cfg)
+    loss = tune.loss_function(scn, scn.gains, mask, tune.Objective(), _cfg(scn))
     batch = tune.make_batch(scn, spec, 0, 2)
     return scn, spec, mask, loss, batch
 
@@ -52,7 +63,8 @@ def test_log_map_round_trip_and_freezing(setup):
 def test_gradient_matches_central_finite_differences(setup, reverse_grad):
     scn, _, mask, loss, batch = setup
     p = tune.from_gains(scn.gains)
-    f = jax.jit(lambda p: loss(p, batch)[0])
+    prog = _program("loss", scn, batch)
+    f = lambda p: prog(p, scn.gains, mask, batch)[0]
     g = reverse_grad[1]
     # Frozen parameters get no gradient through the mask of to_gains.
     assert float(jnp.abs(g.rho[1])) == 0.0 and float(jnp.abs(g.k)) == 0.0
@@ -69,8 +81,8 @@ def test_gradient_matches_central_finite_differences(setup, reverse_grad):
 
 def test_forward_mode_gradient_equals_reverse_mode(setup, reverse_grad):
     scn, _, mask, loss, batch = setup
-    (v_f, _), g_f = fast_jit(tune.value_and_grad(loss, mask, "forward"))(
-        tune.from_gains(scn.gains), batch)
+    (v_f, _), g_f = _program("forward", scn, batch, mask)(
+        tune.from_gains(scn.gains), scn.gains, mask, batch)
     (v_r, _), g_r = reverse_grad
     assert float(v_f) == pytest.approx(float(v_r), rel=1e-13)
     assert_close(g_f, g_r, tol=(1e-9, 1e-12))
@@ -101,8 +113,15 @@ def test_gradient_vs_horizon_matches_finite_differences(setup):
 
 
 def test_tuner_lowers_validation_loss_and_keeps_frozen(setup):
-    scn, spec, _, _, _ = setup
-    res = tune.tune(scn, spec, iterations=4, batch=2, seed=0, lr=0.1, progress=False)
+    scn, spec, _, _, batch = setup
+    # The tuner runs the shared programs: those of the gradient tests (the same scenario,
+    # rollout, objective, batch size and options), so it compiles nothing of its own but
+    # the optimiser's update.
+    _program("reverse", scn, batch), _program("loss", scn, batch)
+    before = set(tune._PROGRAMS)
+    res = tune.tune(scn, spec, iterations=4, batch=2, seed=0, lr=0.1, progress=False,
+                    compiler_options=fast_compiler_options())
+    assert set(tune._PROGRAMS) == before
     h = res.history
     assert min(h["val"]) < h["val0"]
     assert float(res.gains.rho[1]) == 0.0 and float(res.gains.k) == float(scn.gains.k)
@@ -136,7 +155,10 @@ def test_random_search_baseline_and_evaluate_run(setup):
     # The gradient-free baseline builds its loss inside a jit (constants must stay
     # constants there), keeps the best point, and its gains evaluate on another batch.
     scn, spec, _, _, _ = setup
-    gains, hist = tune.random_search(scn, spec, 6, batch=2, seed=0)
+    fast = fast_compiler_options()
+    gains, hist = tune.random_search(scn, spec, 6, batch=2, seed=0, compiler_options=fast)
     assert len(hist) == 3 and all(b <= a for a, b in zip(hist, hist[1:], strict=False))
-    ev = tune.evaluate(scn, spec, gains, 2, 2)
+    ev = tune.evaluate(scn, spec, gains, 2, 2, compiler_options=fast)
+    # Other gains, everything frozen: the same loss program (base and mask are arguments).
+    assert sum(k[0] == "loss" and k[1] == id(scn) for k in tune._PROGRAMS) == 1
     assert np.isfinite(ev["loss"]) and ev["stopped"] == 0 and ev["dt_times_rate"] > 0
