@@ -92,9 +92,8 @@ def main():
     ap.add_argument("--batch", type=int, default=1024)
     ap.add_argument("--out", default=str(HERE / "results" / "pieces.json"))
     args = ap.parse_args()
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_cpu_use_fusion_emitters" not in flags:
-        os.environ["XLA_FLAGS"] = (flags + " --xla_cpu_use_fusion_emitters=false").strip()
+    # XLA's own flags, as the commands run them (fusion emitters on): set XLA_FLAGS to
+    # measure another configuration.
     import jax
     import jax.numpy as jnp
     import numpy as np
