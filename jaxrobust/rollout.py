@@ -413,25 +413,29 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
             margin = jnp.minimum(margin, jnp.minimum(q[j] - q_min[j], q_max[j] - q[j]))
         acc = state.acc
         w_after = after.astype(dtype)
+        # Keyed by the Metrics they become; the *_sq sums over n_after steps give the
+        # *_rms, ``last`` the *_final values, assumption_held_steps assumption_frac.
         new_acc = dict(
             n_after=acc["n_after"] + w_after,
             e_p_sq=acc["e_p_sq"] + w_after * e_p_n**2,
             e_p_max=jnp.maximum(acc["e_p_max"], jnp.where(after, e_p_n, 0.0)),
             e_eps_sq=acc["e_eps_sq"] + w_after * e_eps_n**2,
             e_eps_max=jnp.maximum(acc["e_eps_max"], jnp.where(after, e_eps_n, 0.0)),
-            ome_max=jnp.maximum(acc["ome_max"], jnp.where(after, one_m_eta, 0.0)),
+            one_minus_eta_max=jnp.maximum(acc["one_minus_eta_max"],
+                                          jnp.where(after, one_m_eta, 0.0)),
             e_N_sq=acc["e_N_sq"] + w_after * e_N_n**2,
             e_N_max=jnp.maximum(acc["e_N_max"], jnp.where(after, e_N_n, 0.0)),
             z_sup=jnp.maximum(acc["z_sup"], jnp.where(after, z_n, 0.0)),
             tau_peak=jnp.maximum(acc["tau_peak"], tau_abs),
             tau_excess=jnp.maximum(acc["tau_excess"], excess),
-            cost_p=acc["cost_p"] + dt * e_p_n**2,
-            cost_o=acc["cost_o"] + dt * e_eps_n**2,
-            cost_tau=acc["cost_tau"] + dt * la.dotn(c1.tau, c1.tau),
-            margin=jnp.minimum(acc["margin"], margin),
+            tracking_cost=acc["tracking_cost"] + dt * e_p_n**2,
+            tracking_cost_o=acc["tracking_cost_o"] + dt * e_eps_n**2,
+            torque_cost=acc["torque_cost"] + dt * la.dotn(c1.tau, c1.tau),
+            joint_margin_min=jnp.minimum(acc["joint_margin_min"], margin),
             e_eta_min=jnp.minimum(acc["e_eta_min"], c1.e_phi[0]),
-            a_held=acc["a_held"] + (ratio <= 1.0).astype(dtype),
-            a_ratio=jnp.maximum(acc["a_ratio"], ratio),
+            assumption_held_steps=(acc["assumption_held_steps"]
+                                   + (ratio <= 1.0).astype(dtype)),
+            assumption_ratio_max=jnp.maximum(acc["assumption_ratio_max"], ratio),
             last=(e_p_n, e_eps_n, one_m_eta),
         )
 
@@ -466,8 +470,8 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
                 # gradient-vs-horizon diagnostic).
                 r = dict(t=t, e_p=e_p_n, e_eps=e_eps_n, one_minus_eta=one_m_eta, z=z_n,
                          r_q=la.safe_norm_seq(c1.r_q), e_N=e_N_n, tau_max=tau_abs,
-                         ratio29=ratio, cost_p=new_acc["cost_p"], cost_o=new_acc["cost_o"],
-                         cost_tau=new_acc["cost_tau"])
+                         ratio29=ratio, cost_p=new_acc["tracking_cost"],
+                         cost_o=new_acc["tracking_cost_o"], cost_tau=new_acc["torque_cost"])
                 if cfg.traces in ("vectors", "full"):
                     r.update(tau=jnp.stack(c1.tau), e_p_vec=jnp.stack(c1.e_p),
                              e_phi_vec=jnp.stack(c1.e_phi))
@@ -519,11 +523,11 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
     e_ref0 = [x + anchor for x in la.entries(init.e_ref)]
     first0 = (zero, [zero] * n, (zero,) * 3, (zero,) * 4) if noise is None else ()
     acc0 = dict(n_after=zero, e_p_sq=zero, e_p_max=zero, e_eps_sq=zero, e_eps_max=zero,
-                ome_max=zero, e_N_sq=zero, e_N_max=zero, z_sup=zero, tau_peak=zero,
-                tau_excess=zero, cost_p=zero, cost_o=zero, cost_tau=zero,
-                margin=jnp.asarray(jnp.inf, dtype) + anchor,
+                one_minus_eta_max=zero, e_N_sq=zero, e_N_max=zero, z_sup=zero, tau_peak=zero,
+                tau_excess=zero, tracking_cost=zero, tracking_cost_o=zero, torque_cost=zero,
+                joint_margin_min=jnp.asarray(jnp.inf, dtype) + anchor,
                 e_eta_min=jnp.asarray(jnp.inf, dtype) + anchor,
-                a_held=zero, a_ratio=zero, last=(zero, zero, zero))
+                assumption_held_steps=zero, assumption_ratio_max=zero, last=(zero, zero, zero))
     row0 = {}
     if cfg.traces != "none":
         row0 = dict(t=zero, e_p=zero, e_eps=zero, one_minus_eta=zero, z=zero, r_q=zero,
@@ -555,19 +559,21 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
         e_p_final=acc["last"][0],
         e_eps_rms=jnp.sqrt(acc["e_eps_sq"] / n_after), e_eps_max=acc["e_eps_max"],
         e_eps_final=acc["last"][1],
-        one_minus_eta_max=acc["ome_max"], one_minus_eta_final=acc["last"][2],
+        one_minus_eta_max=acc["one_minus_eta_max"], one_minus_eta_final=acc["last"][2],
         e_N_rms=jnp.sqrt(acc["e_N_sq"] / n_after), e_N_max=acc["e_N_max"],
         z_sup=acc["z_sup"], z0=z0_n,
         V0=ctl.lyapunov(model, ctrl, jnp.stack(q0), jnp.stack(list(r_q_c0)),
                         jnp.stack(list(e_p_c0)), jnp.stack(list(e_phi_c0))),
         phi0=phi0_m,
         tau_peak=acc["tau_peak"], tau_excess=acc["tau_excess"],
-        tracking_cost=acc["cost_p"], tracking_cost_o=acc["cost_o"], torque_cost=acc["cost_tau"],
+        tracking_cost=acc["tracking_cost"], tracking_cost_o=acc["tracking_cost_o"],
+        torque_cost=acc["torque_cost"],
         manipulability_min=jnp.min(manip), manipulability_final=manip[-1],
-        sigma_min=jnp.min(sig), joint_margin_min=acc["margin"],
+        sigma_min=jnp.min(sig), joint_margin_min=acc["joint_margin_min"],
         joint_margin_final=margin_final,
         e_eta_min=acc["e_eta_min"],
-        assumption_frac=acc["a_held"] / cfg.n_steps, assumption_ratio_max=acc["a_ratio"],
+        assumption_frac=acc["assumption_held_steps"] / cfg.n_steps,
+        assumption_ratio_max=acc["assumption_ratio_max"],
         t_fail=state.t_fail,
     )
     traces = {}
