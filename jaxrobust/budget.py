@@ -28,8 +28,8 @@ INDEX_BYTES = 8  # a step index (int64 under x64; counted as 8 either way)
 
 def trace_numbers(traces: str, n: int) -> int:
     """Numbers stored per trace point and sample: ``"none"`` still keeps the kinematic
-    health (2), ``"scalars"`` 12 norms and integrals more, ``"full"`` also ``q, qd, tau``
-    (``3 n``), ``e_p, e_phi`` (7) and ``V``."""
+    health (2), ``"scalars"`` 12 norms and integrals more, ``"vectors"`` also ``tau``
+    (``n``) and ``e_p, e_phi`` (7), ``"full"`` also ``q, qd`` (``2 n``) and ``V``."""
     return {"none": 2, "scalars": 14, "vectors": 14 + n + 7, "full": 14 + 3 * n + 8}[traces]
 
 

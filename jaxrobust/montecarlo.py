@@ -77,18 +77,25 @@ def mc_rollout_config(scn: S.Scenario) -> ro.RolloutConfig:
 WORST_TRACES = ("tau", "e_p_vec", "e_phi_vec")  # kept for each chunk's worst sample
 
 
+def worst_position(status, z_sup, stop_mask: int) -> int:
+    """Position of the worst sample: the largest ``sup ||z_q||`` among those no
+    ``stop_on`` event stopped (the first of equals); ``-1`` if every one stopped."""
+    ok = (np.asarray(status) & stop_mask) == 0
+    if not ok.any():
+        return -1
+    return int(np.argmax(np.where(ok, z_sup, -np.inf)))
+
+
 def keep_worst(part: dict, stop_mask: int) -> dict:
     """Replace a chunk's vector traces (``trace_tau`` ...) by those of its worst sample:
     the largest ``sup ||z_q||`` among the samples no ``stop_on`` event stopped
     (``worst_index = -1`` and NaN traces where every sample stopped). The report
     draws the run's worst sample from these (one per chunk): no second program."""
-    ok = (part["status"] & stop_mask) == 0
-    score = np.where(ok, part["m_z_sup"], -np.inf)
-    j = int(np.argmax(score))
+    j = worst_position(part["status"], part["m_z_sup"], stop_mask)
     for name in WORST_TRACES:
         tr = part.pop(f"trace_{name}")
-        part[f"worst_{name}"] = (tr[j] if ok[j] else np.full_like(tr[j], np.nan))[None]
-    part["worst_index"] = np.asarray([part["index"][j] if ok[j] else -1])
+        part[f"worst_{name}"] = (tr[j] if j >= 0 else np.full_like(tr[0], np.nan))[None]
+    part["worst_index"] = np.asarray([part["index"][j] if j >= 0 else -1])
     return part
 
 
@@ -99,7 +106,7 @@ def worst_sample_traces(data: dict, cfg: ro.RolloutConfig, index: int) -> dict |
     if not len(where):
         return None
     tr = {name: data[f"worst_{name}"][where[0]] for name in WORST_TRACES}
-    tr["t"] = np.arange(cfg.n_trace) * cfg.trace_every * cfg.dt
+    tr["t"] = cfg.trace_times
     return tr
 
 

@@ -26,7 +26,7 @@ from jaxrobust import rollout as ro
 def envelope_series(scn, data: dict, cfg: ro.RolloutConfig):
     """``(t, {name: (n_ok, n_t)})``: the decimated error traces of the samples that did
     not stop, for :func:`jaxrobust.plots.envelopes`."""
-    t = np.arange(cfg.n_trace) * cfg.trace_every * cfg.dt
+    t = cfg.trace_times
     ok = (data["status"] & cfg.stop_mask) == 0
     series = {r"$\|e_p\|$ [m]": data["trace_e_p"][ok], r"$\|z_q\|$": data["trace_z"][ok]}
     if scn.controller.m == 6:
@@ -75,8 +75,8 @@ def write_report(out, scn, spec, data, summary, per, cfg, timing, seed,
         title="Empirical vs theoretical bound", color=data["m_assumption_frac"][ok],
         clabel="fraction of time (29) held")
     if ok.any():
-        worst = int(data["index"][ok][np.argmax(data["m_z_sup"][ok])])
-        summary["worst_sample"] = worst
+        pos = montecarlo.worst_position(data["status"], data["m_z_sup"], cfg.stop_mask)
+        summary["worst_sample"] = int(data["index"][pos])
     if ok.any() and worst_traces:
         figs.update(write_worst_sample(out, scn, data, cfg, summary["worst_sample"]))
     sens = summary["sensitivity"][:12]

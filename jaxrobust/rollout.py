@@ -130,6 +130,12 @@ class RolloutConfig:
         return int(round(self.duration / self.dt)) // self.trace_every
 
     @property
+    def trace_times(self) -> np.ndarray:
+        """``(n_trace,)`` s: the times of the stored trace points (each trace interval's
+        first step)."""
+        return np.arange(self.n_trace) * self.trace_every * self.dt
+
+    @property
     def n_steps(self) -> int:
         return self.n_trace * self.trace_every
 

@@ -198,6 +198,12 @@ def loss_function(scn: Scenario, base: ctl.Gains, mask: Params, obj: Objective,
 GRADIENT_MODES = ("forward", "reverse")
 
 
+def _check_gradient_mode(mode: str) -> None:
+    if mode not in GRADIENT_MODES:
+        raise ConfigError(f"gradient mode {mode!r} is not allowed; expected one of "
+                          f"{GRADIENT_MODES}")
+
+
 def value_and_grad(loss, mask: Params, mode: str = "reverse"):
     """``(p, batch) -> ((loss, aux), grad)`` of ``loss`` w.r.t. the tuned entries of ``p``
     (frozen entries get exactly 0).
@@ -208,9 +214,7 @@ def value_and_grad(loss, mask: Params, mode: str = "reverse"):
     ``"reverse"``: ``jax.value_and_grad`` (reverse mode through the ``lax.scan``; the RK4
     step is under ``jax.checkpoint`` when the rollout config says so).
     """
-    if mode not in GRADIENT_MODES:
-        raise ConfigError(f"gradient mode {mode!r} is not allowed; expected one of "
-                            f"{GRADIENT_MODES}")
+    _check_gradient_mode(mode)
     if mode == "reverse":
         def vg(p, batch):
             out, g = jax.value_and_grad(loss, has_aux=True)(p, batch)
@@ -232,7 +236,7 @@ def program(kind: str, scn: Scenario, obj: Objective, cfg: ro.RolloutConfig, bat
             mask: Params | None = None, compiler_options: dict | None = None):
     """A compiled tuning program, built once per (kind, scenario, objective, rollout
     config, batch size, options) and shared by :func:`tune`, :func:`random_search`,
-    :func:`evaluate`, the benchmarks and the tests:
+    :func:`evaluate` and the tests:
 
     * ``"loss"``: ``f(p, base, mask, batch) -> (loss, (J, metrics, status))``;
     * ``"reverse"``: ``f(p, base, mask, batch) -> ((loss, aux), grad)`` by reverse mode
@@ -389,9 +393,7 @@ def tune(scn: Scenario, spec: perturb.Spec, *, iterations: int = 40, batch: int 
     mask = masks(base, freeze)
     train = make_batch(scn, spec, seed, batch)
     val = make_batch(scn, spec, seed + 1, val_batch or batch)
-    if gradient not in GRADIENT_MODES:
-        raise ConfigError(f"gradient mode {gradient!r} is not allowed; expected one of "
-                          f"{GRADIENT_MODES}")
+    _check_gradient_mode(gradient)  # before program(), whose kinds include "loss"
     sched = optax.cosine_decay_schedule(lr, iterations, alpha=0.1)
     opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(sched))
     p = from_gains(base)
@@ -405,24 +407,24 @@ def tune(scn: Scenario, spec: perturb.Spec, *, iterations: int = 40, batch: int 
         upd, state = opt.update(g, state, p)
         return optax.apply_updates(p, upd), state, optax.tree.norm(g)
 
-    def compiled_step(p, state, batch):
+    def train_step(p, state, batch):
         (value, _), g = vg(p, base, mask, batch)
         p, state, gnorm = update(p, state, g)
         return p, state, value, gnorm
 
-    def compiled_val(p, b):
+    def val_loss_at(p, b):
         return val_loss(p, base, mask, b)[0]
 
     compile_s = time.perf_counter() - t0
     hist = {"train": [], "val": [], "grad_norm": [], "gains": []}
-    best = (float(compiled_val(p, val)), p, 0)
+    best = (float(val_loss_at(p, val)), p, 0)
     hist["val0"] = best[0]
     bar = _bar(iterations, progress)
     t0 = time.perf_counter()
     since_best = 0
     for it in range(iterations):
-        p, state, value, gnorm = compiled_step(p, state, train)
-        v = float(compiled_val(p, val))
+        p, state, value, gnorm = train_step(p, state, train)
+        v = float(val_loss_at(p, val))
         hist["train"].append(float(value))
         hist["val"].append(v)
         hist["grad_norm"].append(float(gnorm))
