@@ -7,6 +7,8 @@ once with 4160 samples, each in a fresh process, and reports
 * the *marginal* rate ``(4160 - 64) x 1000 / (wall(4160) - wall(64))`` sample-steps/s:
   what one more sample costs, with start-up, compile and report writing cancelled;
 * the engine's own figures from each run's ``summary.json`` (compile and run time);
+  both runs compile cold (``JAXROBUST_COMPILE_CACHE=off``), and a third, smaller pair
+  times a rerun whose programs come from the persistent compilation cache;
 * the peers of :mod:`peers` (a NumPy closed loop and Pinocchio + NumPy, one sample at a
   time, each first checked to agree with the JAX rollout), measured in the same run.
 
@@ -32,17 +34,22 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
 
-def run_cli(samples, duration, dt, extra, out):
+def run_cli(samples, duration, dt, extra, out, cache="off"):
+    """One ``jaxrobust montecarlo`` process; ``cache``: its persistent compilation cache
+    (``$JAXROBUST_COMPILE_CACHE``; "off" compiles every program)."""
+    env = dict(os.environ, JAXROBUST_COMPILE_CACHE=str(cache))
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
     cmd = [sys.executable, "-m", "jaxrobust.cli", "montecarlo", "--samples", str(samples),
            "--duration", str(duration), "--dt", str(dt), "--no-progress", "--out", str(out),
            *extra]
     t0 = time.perf_counter()
-    proc = subprocess.run(cmd, capture_output=True, text=True)
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
     wall = time.perf_counter() - t0
     if proc.returncode != 0:
         raise SystemExit(f"{' '.join(cmd)} failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
     timing = json.loads((Path(out) / "summary.json").read_text())["timing"]
-    return dict(samples=samples, wall_s=wall, **timing, stdout_tail=proc.stdout[-400:])
+    return dict(samples=samples, wall_s=wall, cache=str(cache), **timing,
+                stdout_tail=proc.stdout[-400:])
 
 
 def main():
@@ -61,6 +68,13 @@ def main():
         for n in args.samples:
             print(f"[montecarlo --samples {n}] ...", flush=True)
             runs.append(run_cli(n, args.duration, args.dt, extra, Path(tmp) / f"mc{n}"))
+        # A rerun, as a user repeats a study: its programs come from the persistent
+        # compilation cache that a first run filled (the two runs above compiled cold).
+        cache = Path(tmp) / "xla-cache"
+        n = args.samples[0]
+        print(f"[montecarlo --samples {n}, twice with a compilation cache] ...", flush=True)
+        run_cli(n, args.duration, args.dt, extra, Path(tmp) / "fill", cache)
+        rerun = run_cli(n, args.duration, args.dt, extra, Path(tmp) / "rerun", cache)
     (a, b) = runs
     marginal = (b["samples"] - a["samples"]) * steps / (b["wall_s"] - a["wall_s"])
     engine = (b["samples"] - a["samples"]) * steps / (b["run_s"] - a["run_s"])
@@ -69,7 +83,7 @@ def main():
                      python=platform.python_version(), xla_flags=os.environ.get("XLA_FLAGS", ""),
                      load_start=os.getloadavg()),
         settings=dict(duration_s=args.duration, dt_s=args.dt, steps=steps, extra=args.extra),
-        runs=runs, marginal_sample_steps_per_s=marginal,
+        runs=runs, rerun_from_cache=rerun, marginal_sample_steps_per_s=marginal,
         engine_marginal_sample_steps_per_s=engine)
     if not args.no_peers:
         from throughput import peers
@@ -83,6 +97,9 @@ def main():
     for r in runs:
         print(f"| {r['samples']} | {r['wall_s']:.1f} | {r['compile_s']:.1f} | {r['run_s']:.1f} | "
               f"{r.get('sample_steps_per_s', float('nan')):,.0f} |")
+    print(f"| {rerun['samples']}, rerun from the compilation cache | {rerun['wall_s']:.1f} | "
+          f"{rerun['compile_s']:.1f} | {rerun['run_s']:.1f} | "
+          f"{rerun.get('sample_steps_per_s', float('nan')):,.0f} |")
     print(f"\nmarginal (wall): {marginal:,.0f} sample-steps/s; engine (run time): {engine:,.0f}")
     for name, p in report.get("peers", {}).items():
         if "sample_steps_per_s" in p:

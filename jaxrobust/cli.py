@@ -33,6 +33,16 @@ def _common(p: argparse.ArgumentParser, out_default: str):
     p.add_argument("--float32", action="store_true", help="run in float32 (default float64)")
 
 
+TUNE_DURATION = 1.0  # s, the tuner's default horizon (a scenario's own is a study's)
+
+
+def _help(p: argparse.ArgumentParser, flag: str, text: str) -> None:
+    """Replace the help text of ``p``'s ``flag``."""
+    for a in p._actions:
+        if flag in a.option_strings:
+            a.help = text
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="jaxrobust", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -115,6 +125,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-progress", action="store_true")
     s = sub.add_parser("tune", help="gradient tuning of the gains with optax")
     _common(s, "runs/tune")
+    s.set_defaults(duration=TUNE_DURATION)
+    _help(s, "--duration", f"simulated time of each training rollout, s (default "
+          f"{TUNE_DURATION:g}: the tuner's horizon, not the scenario's)")
     s.add_argument("--iterations", type=int, default=40)
     s.add_argument("--batch", type=int, default=16)
     s.add_argument("--uncertainty", type=float, default=0.2)
@@ -531,14 +544,28 @@ COMMANDS = {"simulate": cmd_simulate, "selfmotion": cmd_selfmotion,
             "worstcase": cmd_worstcase}
 
 
-def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
-    # One XLA host device per core and the faster-compiling loop emitters, unless the
-    # user's XLA_FLAGS says otherwise (jaxrobust.xla_setup); before the backend starts.
-    from jaxrobust.xla_setup import configure_host
+def start_jax(float64: bool = True):
+    """Start JAX as the command-line tools (and the sweep scripts) run it; returns ``jax``.
+
+    One XLA host device per core unless the user's ``XLA_FLAGS`` says otherwise
+    (:func:`jaxrobust.xla_setup.configure_host`, before the CPU backend starts), float64
+    unless ``float64=False``, and JAX's persistent compilation cache in
+    :func:`jaxrobust.xla_setup.compile_cache_dir` (unless the user set one or turned it
+    off), so that a rerun of a study loads its programs instead of compiling them."""
+    from jaxrobust.xla_setup import CACHE_MAX_BYTES, compile_cache_dir, configure_host
     configure_host()
     import jax
-    jax.config.update("jax_enable_x64", not getattr(args, "float32", False))
+    jax.config.update("jax_enable_x64", float64)
+    cache = compile_cache_dir()
+    if cache and jax.config.jax_compilation_cache_dir is None:
+        jax.config.update("jax_compilation_cache_dir", cache)
+        jax.config.update("jax_compilation_cache_max_size", CACHE_MAX_BYTES)
+    return jax
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    start_jax(float64=not getattr(args, "float32", False))
     from jaxrobust.config import ConfigError
     from jaxrobust.distributed import DistributedError
     try:

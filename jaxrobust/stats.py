@@ -96,51 +96,62 @@ def spearman(x, y) -> float:
 def spearman_test(x, y, permutations: int = 2000, seed: int = 0) -> dict:
     """Spearman's rho of ``y (n,)`` against each row of ``x (k, n)`` (or one ``x (n,)``),
     with its two-sided permutation p-value under "no association" and a 95 % interval.
+    ``y (r, n)`` tests ``r`` responses against the same rows at the cost of one: every
+    array of the result gains a leading axis of ``r``.
 
-    Returns arrays (or scalars for one ``x``) ``rho``, ``p_value`` (``(1 + #{|rho_perm| >=
-    |rho|}) / (1 + permutations)``, exact for any ``n``; the same ``permutations`` of
-    ``y``'s ranks for every row) and ``ci95_low``, ``ci95_high`` (Fisher's z with
-    Bonett & Wright's variance ``(1 + rho^2 / 2) / (n - 3)``; approximate). A constant
-    row has ``rho = p = NaN``. Samples where ``y`` or any row is non-finite are dropped."""
+    Returns arrays (or scalars for one ``x`` and one ``y``) ``rho``, ``p_value`` (``(1 +
+    #{|rho_perm| >= |rho|}) / (1 + permutations)``, exact for any ``n``; the same
+    ``permutations`` of the sample order for every row and every response) and
+    ``ci95_low``, ``ci95_high`` (Fisher's z with Bonett & Wright's variance ``(1 + rho^2 /
+    2) / (n - 3)``; approximate). A constant row has ``rho = p = NaN``. Samples where any
+    response or any row is non-finite are dropped."""
     x = np.asarray(x, float)
-    one = x.ndim == 1
-    x = np.atleast_2d(x)
     y = np.asarray(y, float)
-    ok = np.isfinite(y) & np.all(np.isfinite(x), axis=0)
-    x, y = x[:, ok], y[ok]
-    n, k = len(y), x.shape[0]
-    nan = np.full(k, np.nan)
+    one_x, one_y = x.ndim == 1, y.ndim == 1
+    x, y = np.atleast_2d(x), np.atleast_2d(y)
+    ok = np.all(np.isfinite(y), axis=0) & np.all(np.isfinite(x), axis=0)
+    x, y = x[:, ok], y[:, ok]
+    n, k, r = y.shape[1], x.shape[0], y.shape[0]
+    nan = np.full((r, k), np.nan)
     out = {"rho": nan.copy(), "p_value": nan.copy(), "ci95_low": nan.copy(),
            "ci95_high": nan.copy(), "n": n}
     if n >= 3:
-        ry = _ranks(y)
-        ry = ry - ry.mean()
+        ry = np.stack([_ranks(row) for row in y])
+        ry = ry - ry.mean(axis=1, keepdims=True)
         rx = np.stack([_ranks(row) for row in x])
         rx = rx - rx.mean(axis=1, keepdims=True)
-        sx = np.sqrt(np.mean(rx**2, axis=1))
-        sy = np.sqrt(np.mean(ry**2))
-        good = (sx > 0) & (sy > 0)
+        sx = np.sqrt(np.mean(rx**2, axis=1))  # (k,)
+        sy = np.sqrt(np.mean(ry**2, axis=1))  # (r,)
+        good = (sx > 0)[None, :] & (sy > 0)[:, None]  # (r, k)
         if good.any():
-            denom = n * np.where(good, sx, 1.0) * (sy if sy > 0 else 1.0)
-            rho = rx @ ry / denom
+            denom = n * np.where(sx > 0, sx, 1.0)[None, :] * np.where(sy > 0, sy, 1.0)[:, None]
+            rho = ry @ rx.T / denom
             rng = np.random.default_rng(seed)
-            exceed = np.zeros(k)
+            exceed = np.zeros((r, k))
+            rxT = np.ascontiguousarray(rx.T)
             for start in range(0, permutations, 2000):  # blocks: bounded memory
                 m = min(2000, permutations - start)
-                perm = rng.permuted(np.broadcast_to(ry, (m, n)), axis=1)
-                rho_p = (perm @ rx.T) / denom  # (m, k)
-                exceed += np.sum(np.abs(rho_p) >= np.abs(rho) * (1 - 1e-12), axis=0)
+                # Shuffling the sample order draws the same permutations as shuffling any
+                # response's values (the swaps do not depend on the data): one draw serves
+                # every response.
+                order = rng.permuted(np.broadcast_to(np.arange(n), (m, n)), axis=1)
+                for i in range(r):
+                    rho_p = (ry[i][order] @ rxT) / denom[i]  # (m, k)
+                    exceed[i] += np.sum(np.abs(rho_p) >= np.abs(rho[i]) * (1 - 1e-12), axis=0)
             p = (1.0 + exceed) / (1.0 + permutations)
-            r = np.clip(rho, -1 + 1e-15, 1 - 1e-15)
+            rc = np.clip(rho, -1 + 1e-15, 1 - 1e-15)
             if n > 3:
-                se = np.sqrt((1 + r**2 / 2) / (n - 3))
-                lo, hi = np.tanh(np.arctanh(r) - 1.96 * se), np.tanh(np.arctanh(r) + 1.96 * se)
+                se = np.sqrt((1 + rc**2 / 2) / (n - 3))
+                lo = np.tanh(np.arctanh(rc) - 1.96 * se)
+                hi = np.tanh(np.arctanh(rc) + 1.96 * se)
             else:
-                lo, hi = np.full(k, -1.0), np.full(k, 1.0)
+                lo, hi = np.full((r, k), -1.0), np.full((r, k), 1.0)
             for key, v in (("rho", rho), ("p_value", p), ("ci95_low", lo), ("ci95_high", hi)):
                 out[key] = np.where(good, v, np.nan)
-    if one:
-        return {key: (float(v[0]) if key != "n" else v) for key, v in out.items()}
+    for key in ("rho", "p_value", "ci95_low", "ci95_high"):
+        v = out[key][:, 0] if one_x else out[key]
+        v = v[0] if one_y else v
+        out[key] = float(v) if np.ndim(v) == 0 else v
     return out
 
 

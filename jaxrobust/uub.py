@@ -298,9 +298,12 @@ def sensitivity(data: dict, ok, permutations: int | None = None, alpha: float = 
     if permutations is None:
         permutations = max(2000, int(np.ceil(10 * len(names) / alpha)))
     x = np.stack([cols[k][ok] for k in names])
+    responses = {"z_sup": "m_z_sup", "e_p_rms": "m_e_p_rms"}
+    both = stats.spearman_test(x, np.stack([data[m][ok] for m in responses.values()]),
+                               permutations=permutations)
     tests = {}
-    for key, metric in (("z_sup", "m_z_sup"), ("e_p_rms", "m_e_p_rms")):
-        t = stats.spearman_test(x, data[metric][ok], permutations=permutations)
+    for i, key in enumerate(responses):
+        t = {f: both[f][i] for f in ("rho", "p_value", "ci95_low", "ci95_high")}
         t["significant"] = stats.holm(t["p_value"], alpha)
         tests[key] = t
     rows = []

@@ -2,7 +2,9 @@
 
 No JAX here: :func:`configure_host` edits ``XLA_FLAGS`` in the environment, which
 XLA reads once, when the first computation creates the CPU backend. A flag that
-the user's own ``XLA_FLAGS`` already names is left as the user set it.
+the user's own ``XLA_FLAGS`` already names is left as the user set it. Also here, as
+plain text: where the tools keep JAX's persistent compilation cache
+(:func:`compile_cache_dir`).
 
 * ``--xla_force_host_platform_device_count=N``, ``N`` = the cores this process may
   run on: XLA:CPU runs one program on about one core, so ``montecarlo`` (which
@@ -42,6 +44,31 @@ def configure_host(devices: int | None = None, environ=None) -> str:
     if extra:
         env["XLA_FLAGS"] = " ".join([flags, *extra]).strip()
     return env.get("XLA_FLAGS", "")
+
+
+CACHE_ENV = "JAXROBUST_COMPILE_CACHE"
+CACHE_MAX_BYTES = 2 * 2**30
+
+
+def compile_cache_dir(environ=None) -> str | None:
+    """Where the command-line tools keep JAX's persistent compilation cache, or None.
+
+    A study, a sweep or a tuning run that repeats a program compiled before (the same
+    scenario structure, chunk, horizon and XLA flags; samples, seeds, gains and plants are
+    run-time arguments) loads it from disk in about a second instead of compiling it again
+    (the Monte Carlo program: ~30 s here). ``$JAXROBUST_COMPILE_CACHE`` names the folder;
+    ``off`` (or ``0``, ``false``, empty) turns the cache off; unset: the folder
+    ``jaxrobust/xla`` under ``$XDG_CACHE_HOME`` (default ``~/.cache``). A user's own
+    ``JAX_COMPILATION_CACHE_DIR`` takes precedence (JAX reads it itself): None here."""
+    env = os.environ if environ is None else environ
+    if env.get("JAX_COMPILATION_CACHE_DIR"):
+        return None
+    value = env.get(CACHE_ENV)
+    if value is not None:
+        return None if value.strip().lower() in ("", "0", "off", "false", "no") else value
+    home = env.get("HOME") or os.path.expanduser("~")
+    base = env.get("XDG_CACHE_HOME") or os.path.join(home, ".cache")
+    return os.path.join(base, "jaxrobust", "xla")
 
 
 def host_devices(environ=None) -> int:

@@ -2,11 +2,11 @@
 
 import argparse
 
-from jaxrobust.xla_setup import configure_host
+from jaxrobust.cli import start_jax
 
-configure_host()  # one XLA host device per core, before JAX starts its CPU backend
-
-import jax  # noqa: E402
+# One XLA host device per core, float64 and the persistent compilation cache, as the
+# command-line tools run (before JAX starts its CPU backend).
+jax = start_jax()
 
 
 def parse(description: str, samples: int = 32, duration: float = 4.0):
@@ -17,6 +17,5 @@ def parse(description: str, samples: int = 32, duration: float = 4.0):
     p.add_argument("--dt", type=float, default=2.5e-4)
     p.add_argument("--out", default="runs/sweeps")
     args = p.parse_args()
-    jax.config.update("jax_enable_x64", True)
     args.base = {"simulation": {"duration": args.duration, "dt": args.dt}}
     return args

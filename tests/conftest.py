@@ -3,12 +3,26 @@ library itself never touches ``jax.config``)."""
 
 import os
 
-# XLA:CPU's older loop emitters compile the closed loop about 1.5-2x faster here (see
-# benchmarks/RESULTS.md); the tests check numerics, not speed. Set before the CPU backend
-# starts, and inherited by the tests' subprocesses.
-if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
-                               + " --xla_cpu_use_fusion_emitters=false").strip()
+# Every program the tests build (here, in the README's examples and in the CLI
+# subprocesses, which inherit the environment) compiles for speed of compilation: XLA:CPU's
+# older loop emitters, no LLVM optimisation and none of its expensive passes. The tests check
+# numerics, not speed (benchmarks/ measures the default flags users run). Set before the CPU
+# backend starts.
+_FAST_FLAGS = {
+    "xla_cpu_use_fusion_emitters": "false",
+    "xla_backend_optimization_level": "0",
+    "xla_llvm_disable_expensive_passes": "true",
+}
+_flags = os.environ.get("XLA_FLAGS", "")
+os.environ["XLA_FLAGS"] = " ".join(
+    [_flags] + [f"--{k}={v}" for k, v in _FAST_FLAGS.items() if k not in _flags]).strip()
+
+# Compiled XLA programs are cached on disk for the session (a fresh folder, never the
+# user's): the Monte Carlo and CLI tests compile the same closed loop in several places,
+# and subprocesses, which read the same variables, share it.
+os.environ["JAX_COMPILATION_CACHE_DIR"] = __import__("tempfile").mkdtemp(
+    prefix="jaxrobust-xla-cache-")
+os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "1"
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
@@ -38,33 +52,6 @@ def assert_close(actual, desired, tol="identity", err_msg=""):
                                    err_msg=err_msg)
 
 
-# Test programs that run a handful of times compile for speed of compilation: XLA:CPU's
-# fusion emitters and LLVM's expensive passes take most of the compile time of the
-# unrolled chain (minutes for the derivative programs).
-FAST_COMPILE = dict(
-    xla_cpu_use_fusion_emitters=False,
-    xla_backend_optimization_level=0,
-    xla_llvm_disable_expensive_passes=True,
-)
-
-
-def fast_compiler_options():
-    """:data:`FAST_COMPILE` on the CPU (other backends do not take these options)."""
-    return FAST_COMPILE if jax.default_backend() == "cpu" else None
-
-
-def fast_jit(fun):
-    """``jax.jit`` with :func:`fast_compiler_options`."""
-    return jax.jit(fun, compiler_options=fast_compiler_options())
-
-
 @pytest.fixture
 def rng():
     return np.random.default_rng(20261212)
-
-# Compiled XLA programs are cached on disk for the session: the Monte Carlo and
-# CLI tests compile the same closed loop in several places (and subprocesses).
-_CACHE_DIR = __import__("tempfile").mkdtemp(prefix="jaxrobust-xla-cache-")
-jax.config.update("jax_compilation_cache_dir", _CACHE_DIR)
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-__import__("os").environ.setdefault("JAXROBUST_TEST_XLA_CACHE", _CACHE_DIR)

@@ -61,3 +61,15 @@ def test_float32_step_count_and_a_run_that_fits(capsys, tmp_path, no_build):
                                itemsize=8)
     assert est["trace_points"] == 2000 and est["bytes"] < 1e6
     budget.check({"duration": 20.0, "dt": 2.5e-4}, est, what="1 sample", itemsize=8)
+
+
+def test_compile_cache_folder_follows_the_environment(tmp_path):
+    from jaxrobust.xla_setup import CACHE_ENV, compile_cache_dir
+    home = {"HOME": str(tmp_path)}
+    assert compile_cache_dir(home) == str(tmp_path / ".cache" / "jaxrobust" / "xla")
+    assert compile_cache_dir(home | {"XDG_CACHE_HOME": "/c"}) == "/c/jaxrobust/xla"
+    assert compile_cache_dir(home | {CACHE_ENV: "/mine"}) == "/mine"
+    for off in ("off", "0", "false", "", "OFF"):
+        assert compile_cache_dir(home | {CACHE_ENV: off}) is None, off
+    # JAX reads its own variable: the tools then leave the cache to it.
+    assert compile_cache_dir(home | {"JAX_COMPILATION_CACHE_DIR": "/j", CACHE_ENV: "/m"}) is None

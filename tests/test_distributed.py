@@ -26,9 +26,8 @@ from jaxrobust import cli, io, montecarlo
 ROOT = Path(__file__).resolve().parents[1]
 STUDY = ["--duration", "0.05", "--dt", "0.001", "--samples", "8", "--chunk", "2", "--seed", "5",
          "--no-progress", "--no-worst-traces", "--wait-timeout", "120"]
-# The subprocesses compile for speed of compilation (see conftest.FAST_COMPILE); the
+# The subprocesses inherit the tests' XLA flags and compilation cache (conftest); the
 # one-process reference is one of them, so every run compares like with like.
-FAST_XLA = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
 TIMEOUT = 300  # s, for one job (bounded: a hung process fails the test, it is killed)
 BOOT = """
 import sys
@@ -54,11 +53,6 @@ sys.exit(main(sys.argv[1:]))
 def _env(**extra):
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH")) if p)
-    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " " + FAST_XLA).strip()
-    cache = os.environ.get("JAXROBUST_TEST_XLA_CACHE")
-    if cache:
-        env["JAX_COMPILATION_CACHE_DIR"] = cache
-        env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "1"
     for k in [k for k in env if k.startswith("SLURM_")] + [montecarlo.FAULT_ENV]:
         env.pop(k, None)
     env.update(extra)

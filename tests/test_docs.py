@@ -53,6 +53,10 @@ def test_readme_python_api_examples_run(tmp_path, monkeypatch):
     ns: dict = {}
     for i, code in enumerate(blocks):
         exec(compile(code, f"README.md Python API example {i + 1}", "exec"), ns)
+    # The examples' scenario is tests/test_tune.py's, so that the tuner's programs compiled
+    # by one are loaded by the other from the session's compilation cache (suite time).
+    from test_tune import OVERRIDES
+    assert {"simulation": ns["sim"], "initial": ns["init"]} == OVERRIDES
     run = ns["run"]
     assert run["samples"]["m_z_sup"].shape == (4,)
     assert (tmp_path / "runs" / "api_mc" / "report.md").is_file()

@@ -12,7 +12,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from conftest import assert_close
-from conftest import fast_jit as _jit
 from jax.test_util import check_jvp, check_vjp
 
 import jaxrobust.robots
@@ -60,7 +59,7 @@ def _states(robot, n=N_STATES, seed=SEED):
 
 
 def _batched(fun, robot, *args):
-    return _jit(jax.vmap(fun, in_axes=(None,) + (0,) * len(args)))(robot, *args)
+    return jax.jit(jax.vmap(fun, in_axes=(None,) + (0,) * len(args)))(robot, *args)
 
 
 def _scaled(x, ref):
@@ -215,7 +214,7 @@ def test_energy_conserved_under_rk4(robot):
     breaks the power balance."""
     robot = _frictionless(robot)
     q, qd, _ = _states(robot, n=4)
-    E0, E, T = _jit(jax.vmap(lambda q_, qd_: _rk4_energy(robot, q_, qd_, 5e-4, 1000)))(
+    E0, E, T = jax.jit(jax.vmap(lambda q_, qd_: _rk4_energy(robot, q_, qd_, 5e-4, 1000)))(
         q, qd)
     E0, E, T = (np.asarray(a) for a in (E0, E, T))
     T_max = np.max(T, axis=1)
@@ -229,7 +228,7 @@ def test_vmap_equals_loop(robot, case):
     """The batched program of ``case`` gives each sample what the one-sample program
     gives."""
     (q, qd, _, _), out = case
-    one = _jit(dynamics.forward_dynamics)
+    one = jax.jit(dynamics.forward_dynamics)
     loop = np.stack([one(robot, *a) for a in zip(q[:4], qd[:4], out["tau"][:4], strict=True)])
     assert_close(out["qdd_round_trip"][:4], loop, (1e-12, 1e-12))
 
@@ -258,9 +257,9 @@ def test_gradients(robot, case):
         return (dynamics.inverse_dynamics(r, q, qd, qdd),
                 dynamics.forward_dynamics(r, q, qd, tau))
 
-    f_jit = _jit(f)
-    f_jvp = _jit(lambda primals, tangents: jax.jvp(f, primals, tangents))
-    vjp_apply = _jit(lambda primals, ct: jax.vjp(f, *primals)[1](ct))
+    f_jit = jax.jit(f)
+    f_jvp = jax.jit(lambda primals, tangents: jax.jvp(f, primals, tangents))
+    vjp_apply = jax.jit(lambda primals, ct: jax.vjp(f, *primals)[1](ct))
     args = (q, robot.mass, robot.com, robot.inertia)
     check_jvp(f_jit, f_jvp, args, eps=1e-6)
     check_vjp(f_jit, lambda *a: (f_jit(*a), lambda ct: vjp_apply(a, ct)), args, eps=1e-6)
@@ -301,7 +300,7 @@ def test_inverse_kinematics_recovers_pose(robot):
     q0 = q_true + np.random.default_rng(SEED + 1).uniform(-0.1, 0.1, q_true.shape)
     p_d, R_d = _batched(kinematics.forward, robot, q_true)
     tol = 1e-9
-    res = _jit(jax.vmap(lambda p, R, q: kinematics.inverse(robot, p, R, q, tol=tol)))(
+    res = jax.jit(jax.vmap(lambda p, R, q: kinematics.inverse(robot, p, R, q, tol=tol)))(
         p_d, R_d, q0)
     assert np.all(np.asarray(res.success)), res
     p, R = _batched(kinematics.forward, robot, res.q)

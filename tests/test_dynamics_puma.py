@@ -20,7 +20,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from conftest import assert_close
-from conftest import fast_jit as _jit
 
 from jaxrobust import dynamics, interop, kinematics, robots
 from jaxrobust.robots.puma560 import PEDESTAL_RTB
@@ -52,7 +51,7 @@ def _states(robot, n=N_STATES, seed=SEED, qd_min=0.0):
     return q, qd, qdd
 
 
-@_jit
+@jax.jit
 def _ours(robot, q, qd, qdd):
     """Every quantity under test, batched over states (one compile for all PUMA variants)."""
 
@@ -138,7 +137,7 @@ def test_puma_friction_vs_rtb(rtb):
     ref = rtb.models.DH.Puma560()
     robot = robots.puma560(base_height=PEDESTAL_RTB)
     _, qd, _ = _states(robot, qd_min=0.2)
-    ours = _jit(jax.vmap(lambda v: dynamics.friction(robot, v)))(qd)
+    ours = jax.jit(jax.vmap(lambda v: dynamics.friction(robot, v)))(qd)
     # RTB returns the torque the friction applies to the joint, -F(qd).
     want = -np.stack([ref.friction(v) for v in qd])
     assert_close(ours, want, "oracle")
@@ -150,7 +149,7 @@ def test_puma_forward_dynamics_with_friction_vs_rtb(rtb):
     robot = robots.puma560(base_height=PEDESTAL_RTB)
     q, qd, _ = _states(robot, n=16, qd_min=0.2)
     tau = np.random.default_rng(SEED + 1).uniform(-20.0, 20.0, q.shape)
-    ours = _jit(jax.vmap(lambda *a: dynamics.forward_dynamics(robot, *a)))(q, qd, tau)
+    ours = jax.jit(jax.vmap(lambda *a: dynamics.forward_dynamics(robot, *a)))(q, qd, tau)
     want = np.stack([ref.accel(*a) for a in zip(q, qd, tau, strict=True)])
     assert_close(ours, want, "oracle")
 
@@ -195,7 +194,7 @@ def test_forward_dynamics_vs_aba(pin):
     data = model.createData()
     q, qd, _ = _states(robot)
     tau = np.random.default_rng(SEED + 2).uniform(-30.0, 30.0, q.shape)
-    ours = _jit(jax.vmap(lambda *a: dynamics.forward_dynamics(robot, *a)))(q, qd, tau)
+    ours = jax.jit(jax.vmap(lambda *a: dynamics.forward_dynamics(robot, *a)))(q, qd, tau)
     want = np.stack([pin.aba(model, data, *a).copy() for a in zip(q, qd, tau, strict=True)])
     assert_close(ours, want, "oracle")
 

@@ -10,8 +10,8 @@ round-off: metrics to 1e-10 relative, the stored traces to 1e-10 of their scale.
 import json
 from pathlib import Path
 
+import jax
 import numpy as np
-from conftest import fast_jit
 
 from jaxrobust import rollout as ro
 from jaxrobust import scenario
@@ -28,7 +28,7 @@ ABS_FLOOR = {"one_minus_eta_max": 1e-15, "one_minus_eta_final": 1e-15,
 def test_default_scenario_rolls_out_as_before():
     scn = scenario.load(overrides=DATA["overrides"]).with_rollout(
         traces="full", trace_every=DATA["trace_every"])
-    res = fast_jit(lambda: ro.rollout(scn.plant, scn.model, scn.gains, scn.trajectory,
+    res = jax.jit(lambda: ro.rollout(scn.plant, scn.model, scn.gains, scn.trajectory,
                                       scn.disturbance, scn.init, scn.rollout, scn.controller))()
     assert int(res.status) == DATA["status"]
     for name, want in DATA["metrics"].items():

@@ -6,13 +6,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import assert_close, fast_compiler_options, fast_jit
+from conftest import assert_close
 
 from jaxrobust import perturb, report, stiffness, tune
 from jaxrobust import scenario as S
 
 # A short, smooth problem: 0.1 s at dt = 2.5e-4 with an initial position error so
-# the gains matter from the first step.
+# the gains matter from the first step. The README's Python API examples use the same
+# scenario (tests/test_docs.py checks it): their tuner compiles the same programs.
 OVERRIDES = {"simulation": {"duration": 0.1, "dt": 2.5e-4, "settle_time": 0.05},
              "initial": {"position_offset": [0.01, -0.01, 0.005]}}
 
@@ -23,9 +24,8 @@ def _cfg(scn):
 
 
 def _program(kind, scn, batch, mask=None):
-    """The tuner's own shared program (:func:`jaxrobust.tune.program`), fast-compiled."""
-    return tune.program(kind, scn, tune.Objective(), _cfg(scn), batch, mask,
-                        fast_compiler_options())
+    """The tuner's own shared program (:func:`jaxrobust.tune.program`)."""
+    return tune.program(kind, scn, tune.Objective(), _cfg(scn), batch, mask)
 
 
 @pytest.fixture(scope="module")
@@ -96,11 +96,10 @@ def test_gradient_vs_horizon_matches_finite_differences(setup):
     # differences of J(h) itself; at the end, J(T) is the integral part of the loss.
     scn, spec, _, _, _ = setup
     f, mask = tune.horizon_cost_function(scn, spec, size=1)
-    diag = tune.gradient_vs_horizon(scn, spec, {"paper": scn.gains}, size=1,
-                                    compiler_options=fast_compiler_options())
+    diag = tune.gradient_vs_horizon(scn, spec, {"paper": scn.gains}, size=1)
     d = diag["paper"]
     p = tune.from_gains(scn.gains)
-    J = fast_jit(lambda p_: f(p_)[0])
+    J = jax.jit(lambda p_: f(p_)[0])
     np.testing.assert_allclose(np.asarray(J(p)), d["cost"], rtol=1e-12)
     h = 1e-5
     e = jnp.zeros(3).at[0].set(h)
@@ -119,8 +118,7 @@ def test_tuner_lowers_validation_loss_and_keeps_frozen(setup):
     # the optimiser's update.
     _program("reverse", scn, batch), _program("loss", scn, batch)
     before = set(tune._PROGRAMS)
-    res = tune.tune(scn, spec, iterations=4, batch=2, seed=0, lr=0.1, progress=False,
-                    compiler_options=fast_compiler_options())
+    res = tune.tune(scn, spec, iterations=4, batch=2, seed=0, lr=0.1, progress=False)
     assert set(tune._PROGRAMS) == before
     h = res.history
     assert min(h["val"]) < h["val0"]
@@ -155,10 +153,9 @@ def test_random_search_baseline_and_evaluate_run(setup):
     # The gradient-free baseline builds its loss inside a jit (constants must stay
     # constants there), keeps the best point, and its gains evaluate on another batch.
     scn, spec, _, _, _ = setup
-    fast = fast_compiler_options()
-    gains, hist = tune.random_search(scn, spec, 6, batch=2, seed=0, compiler_options=fast)
+    gains, hist = tune.random_search(scn, spec, 6, batch=2, seed=0)
     assert len(hist) == 3 and all(b <= a for a, b in zip(hist, hist[1:], strict=False))
-    ev = tune.evaluate(scn, spec, gains, 2, 2, compiler_options=fast)
+    ev = tune.evaluate(scn, spec, gains, 2, 2)
     # Other gains, everything frozen: the same loss program (base and mask are arguments).
     assert sum(k[0] == "loss" and k[1] == id(scn) for k in tune._PROGRAMS) == 1
     assert np.isfinite(ev["loss"]) and ev["stopped"] == 0 and ev["dt_times_rate"] > 0

@@ -7,7 +7,6 @@ import json
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import fast_compiler_options
 
 from jaxrobust import perturb, report, worstcase
 from jaxrobust import scenario as S
@@ -29,8 +28,7 @@ def spec():
 def result(scn, spec):
     sc = worstcase.SearchConfig(metric="assumption_ratio_max", starts=3, corners=1, pool=4,
                                 iterations=3, lr=0.2)
-    return worstcase.search(scn, spec, sc, progress=False,
-                            compiler_options=fast_compiler_options())
+    return worstcase.search(scn, spec, sc, progress=False)
 
 
 def test_box_is_the_monte_carlo_spec(scn, spec):
