@@ -66,6 +66,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-progress", action="store_true")
     s.add_argument("--no-worst-traces", action="store_true",
                    help="skip the worst sample's error and torque figures")
+    s.add_argument("--gradient-sensitivity", type=int, default=0, metavar="N",
+                   help="also rank the perturbations by d metric / d parameter at the first N "
+                        "samples (derivative-based global sensitivity measures; compiles a "
+                        "reverse-mode gradient program; default 0: off)")
+    s.add_argument("--gradient-metric", choices=["e_p_rms", "tracking_cost", "z_sup"],
+                   default="e_p_rms", help="the metric differentiated (default e_p_rms: RMS "
+                   "||e_p|| after T_s; tracking_cost: int ||e_p||^2 dt; z_sup: its "
+                   "log-sum-exp surrogate)")
     d = s.add_argument_group(
         "several processes (jax.distributed)",
         "each process runs its share of the chunks on its local devices into the shared "
@@ -146,6 +154,7 @@ CHECKS = {
     "spec_p": (lambda v: v > 0, "> 0 m"),
     "wait_timeout": (lambda v: v > 0, "> 0 s"),
     "lr": (lambda v: v > 0, "a number > 0"),
+    "gradient_sensitivity": (lambda v: v == 0 or v >= 2, "0 (off) or an integer >= 2"),
 }
 
 
@@ -176,6 +185,11 @@ def check_args(args) -> None:
             continue
         if (isinstance(val, float) and not math.isfinite(val)) or not ok(val):
             raise _config_error(f"{_flag(name)} = {val} is not allowed; expected {allowed}")
+    n_grad, samples = getattr(args, "gradient_sensitivity", None), getattr(args, "samples", None)
+    if n_grad and samples is not None and n_grad > samples:
+        raise _config_error(f"--gradient-sensitivity = {n_grad} is not allowed; expected at "
+                            f"most --samples = {samples} (the gradients are taken at the "
+                            "Monte Carlo's own samples)")
     if getattr(args, "out", None) is not None:
         check_out(args.out)
 
@@ -345,8 +359,15 @@ def cmd_montecarlo(args) -> int:
     info = {"command": "montecarlo", "settings": {k: getattr(args, k) for k in MC_SETTINGS},
             "config_file": args.config, "config": config.load_toml(args.config) if args.config
             else None, "gains_file": args.gains, "gains": _gains_table(args)}
+    info["settings"].update(gradient_sensitivity=args.gradient_sensitivity,
+                            gradient_metric=args.gradient_metric)
     conf = _resolve(args, table=info["config"] or {}, gains=info["gains"])
     _mc_memory(args, conf, args.samples, args.chunk)
+    if args.gradient_sensitivity:
+        from jaxrobust.dgsm import BATCH
+        b = min(BATCH, args.gradient_sensitivity)
+        check_memory(args, conf, traces="scalars", trace_every=_mc_trace_every(conf), batch=b,
+                     what=f"{b} samples per gradient batch", reverse=True)
     if job is not None:
         # A bad input is refused before this process joins the job (the others would wait
         # for it), and the job is joined before anything starts a JAX backend.
@@ -415,6 +436,14 @@ def _monte_carlo(scn, spec, st: dict, out: Path, *, merge_only: bool = False,
               f"{out / 'chunks'}; process 0 merges the run", flush=True)
         return 0
     summary, per = uub.analyse(scn, data, cfg, spec_p=st["spec_p"])
+    n_grad = st.get("gradient_sensitivity") or 0
+    if n_grad:
+        from jaxrobust import dgsm
+        metric = st.get("gradient_metric", "e_p_rms")
+        print(f"gradient sensitivity: d {metric} / d u at the first {n_grad} samples "
+              "(reverse mode, one more compile) ...", flush=True)
+        summary["gradient_sensitivity"] = dgsm.summarise(scn, spec, st["seed"], n_grad, metric,
+                                                         data=data, progress=progress)
     report.write_report(out, scn, spec, data, summary, per, cfg, timing, st["seed"],
                         worst_traces=not st.get("no_worst_traces", False))
     u, c = summary["uub"], summary["claims"]
@@ -424,6 +453,11 @@ def _monte_carlo(scn, spec, st: dict, out: Path, *, merge_only: bool = False,
           f"{report.ci(c['inside_bound_at_Ts'])}, pointwise "
           f"{report.ci(c['inside_bound_pointwise'])}; (29) held throughout "
           f"{report.ci(c['assumption_29_held_throughout'])}")
+    gs = summary.get("gradient_sensitivity")
+    if gs and gs["rows"]:
+        print(f"gradient sensitivity of {gs['metric']} over {gs['used']} samples, largest "
+              "total-Sobol upper bounds: " + ", ".join(
+                  f"{r['parameter']} {r['sobol_total_upper']:.3g}" for r in gs["rows"][:5]))
     print(f"wrote {out / 'report.md'}, summary.json, samples.npz, samples.csv and figures")
     return 0
 

@@ -296,12 +296,17 @@ def draw(spec: Spec, seed: int, i, model: Robot, disturbance: ro.Disturbance,
     Draws that would act on a parameter the unperturbed plant does not have (zero
     mass, no armature, no sigmoid friction) are zeroed, so they cannot show up as
     spurious sensitivities."""
-    n = model.dof
-    dtype = init.q.dtype
-    act = active(spec, model, dtype)
-    v = variates(spec, seed, i, n, disturbance.amplitude.shape[1], dtype)
-    v = {k: x * act[k] if k in act else x for k, x in v.items()}
+    v = sample_variates(spec, seed, i, model, disturbance.amplitude.shape[1], init.q.dtype)
     return (v, *apply(spec, v, model, disturbance, init))
+
+
+def sample_variates(spec: Spec, seed: int, i, model: Robot, n_dist: int,
+                    dtype=jnp.float64) -> dict:
+    """The variates of sample ``i`` of ``seed`` as :func:`draw` uses them: :func:`variates`
+    with the draws on parameters the plant lacks zeroed (:func:`active`)."""
+    act = active(spec, model, dtype)
+    v = variates(spec, seed, i, model.dof, n_dist, dtype)
+    return {k: x * act[k] if k in act else x for k, x in v.items()}
 
 
 def active(spec: Spec, model: Robot, dtype=jnp.float64) -> dict:

@@ -194,6 +194,22 @@ def bars(names, values, path, xlabel="", title=""):
     return _save(fig, path)
 
 
+def against_bound(t, z, bound, labels, path, title="||z_q(t)|| against Theorem 1's bound(t)"):
+    """``z, bound (k, n_t)``: each of ``k`` samples' ``||z_q(t)||`` (solid) with its own
+    ``bound(t)`` (dashed, same colour), ``labels`` one per sample; log scale."""
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    for j, lab in enumerate(labels):
+        line, = ax.semilogy(t, np.maximum(z[j], 1e-16), lw=1.2, label=lab)
+        ax.semilogy(t, np.maximum(bound[j], 1e-16), "--", lw=0.9, color=line.get_color())
+    ax.plot([], [], "k--", lw=0.9, label="bound(t), same colour")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel(r"$\|z_q(t)\|$")
+    ax.set_title(title, fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+    return _save(fig, path)
+
+
 def curves(x, ys: dict, path, xlabel="", ylabel="", title="", logx=False, logy=False):
     fig, ax = plt.subplots(figsize=(6.5, 4))
     for lab, y in ys.items():

@@ -63,6 +63,14 @@ def write_report(out, scn, spec, data, summary, per, cfg, timing, seed,
             out / "pointwise_bound.png",
             title=f"Theorem 1 pointwise: ||z_q(t)|| over bound(t), {ok.sum()} samples "
                   "(inside while < 1)")
+        worst = uub.worst_pointwise(per["pointwise_ratio_max"], ok, uub.WORST_SHOWN)
+        figs["pointwise_bound_worst"] = plots.against_bound(
+            tb, data["trace_z"][worst], bound_t[worst],
+            [f"#{data['index'][j]}: z(0) {data['m_z0'][j]:.2g}, max z/bound "
+             f"{per['pointwise_ratio_max'][j]:.2g}" for j in worst],
+            out / "pointwise_bound_worst.png",
+            title=f"The {len(worst)} samples closest to Theorem 1's bound(t) (transient from "
+                  "V(0) <= lambda2' ||z_q(0)||^2 included)")
     bound_med = float(np.median(per["bound_Ts"]))
     figs["bound_histogram"] = plots.histogram(
         data["m_z_sup"][ok], out / "ultimate_bound_histogram.png",
@@ -86,6 +94,15 @@ def write_report(out, scn, spec, data, summary, per, cfg, timing, seed,
                                          out / "sensitivity.png",
                                          xlabel="Spearman rank correlation with sup ||z_q||",
                                          title="What drives the ultimate bound")
+    gs = summary.get("gradient_sensitivity")
+    if gs and gs["rows"]:
+        top = gs["rows"][:12]
+        figs["gradient_sensitivity"] = plots.bars(
+            [r["parameter"] for r in top],
+            [np.nan_to_num(r["sobol_total_upper"]) for r in top],
+            out / "gradient_sensitivity.png",
+            xlabel=f"DGSM upper bound on the total Sobol index of {gs['metric']}",
+            title=f"What drives {gs['metric']}: gradients over {gs['used']} samples")
     summary["timing"] = timing
     summary["perturbation"] = spec.describe()
     summary["figures"] = {k: str(Path(v).name) for k, v in figs.items()}
@@ -202,6 +219,19 @@ def render_report(scn, s, cfg) -> str:
             f"{ci(c['stayed_on_hemisphere'])}; certified (e_eta(0) >= 0, V(0) < 2, "
             f"lambda2' eps / lambda3 < 2 and (29) held throughout) in "
             f"{ci(c['hemisphere_certified'])}"]
+    if u.get("pointwise_worst_samples"):
+        lines += [
+            f"- the start: ||z_q(0)|| median {_fmt(u['z0']['p50'])}, max {_fmt(u['z0']['max'])};"
+            f" V(0) <= lambda2' ||z_q(0)||^2: median {_fmt(u['V0_upper']['p50'])}, max "
+            f"{_fmt(u['V0_upper']['max'])}" + (f"; the certificate's start condition V(0) < 2"
+                                               f" in {ci(c['V0_below_2'])}"
+                                               if "V0_below_2" in c else "")
+            + f"; lambda2' eps / lambda3 <= {_fmt(u['lambda2_eps_over_lambda3_max'])}",
+            "- closest to bound(t) (`pointwise_bound_worst.png`): " + "; ".join(
+                f"#{w['index']} max z/bound {_fmt(w['ratio_max'])}"
+                + (f" (first crossing {w['first_crossing_s']:.3g} s)"
+                   if np.isfinite(w["first_crossing_s"]) else "")
+                for w in u["pointwise_worst_samples"])]
     if "sub_task" in s:
         st = s["sub_task"]
         lines += [
@@ -238,6 +268,7 @@ def render_report(scn, s, cfg) -> str:
     n_sig = sum(bool(r.get("significant_z_sup")) for r in s["sensitivity"])
     lines += ["", f"{n_sig} of {len(s['sensitivity'])} correlations with sup ||z_q|| are "
               "distinguishable from zero at this sample size."]
+    lines += gradient_section(s)
     lines += ["", "## Figures", ""]
     for k, f in s["figures"].items():
         lines.append(f"![{k}]({f})")
@@ -247,6 +278,42 @@ def render_report(scn, s, cfg) -> str:
               + (f" ({t['sample_steps_per_s']:.3g} sample-steps/s)."
                  if "sample_steps_per_s" in t else "."), ""]
     return "\n".join(lines)
+
+
+def gradient_section(s) -> list:
+    """``report.md``'s section on the gradient sensitivities (:mod:`jaxrobust.dgsm`), if
+    the run computed them."""
+    gs = s.get("gradient_sensitivity")
+    if not gs:
+        return []
+    m = gs["metric"]
+    rho = {r["parameter"]: r.get(f"spearman_{m}") for r in s["sensitivity"]}
+    lines = [
+        "",
+        f"## Sensitivity by gradients (d {m} / d u over {gs['used']} of {gs['samples']} "
+        "samples)",
+        "",
+        f"{gs['samples_are']}, {gs['stopped_or_nonfinite']} left out (stopped or a non-finite "
+        f"gradient). Coordinates: {gs['coordinates']}. Var({m}) = "
+        f"{_fmt(gs['metric_variance'])} over them; the total-Sobol upper bound is C E[(dJ/du)^2]"
+        " / Var J (C: the Poincare constant of u's distribution, 4/pi^2 for U(-1, 1)).",
+        "",
+        "| rank | perturbation | mean dJ/du (95 % CI) | std | E abs(dJ/du) | E (dJ/du)^2 | "
+        "total Sobol <= | Spearman |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in gs["rows"][:15]:
+        lo, hi = r["mean_ci95"]
+        lines.append(f"| {r['rank']} | {r['parameter']} | {_fmt(r['mean'])} ([{_fmt(lo)}, "
+                     f"{_fmt(hi)}]) | {_fmt(r['std'])} | {_fmt(r['mean_abs'])} | "
+                     f"{_fmt(r['mean_sq'])} | {_fmt(r['sobol_total_upper'])} | "
+                     f"{_fmt(rho.get(r['parameter']))} |")
+    if "same_rollouts_max_rel_diff" in gs:
+        lines += ["", f"The gradient program's {m} equals the Monte Carlo's for the same samples "
+                  f"to {gs['same_rollouts_max_rel_diff']:.1e} (relative)."]
+    t = gs["timing"]
+    lines += ["", f"Gradient timing: compile {t['compile_s']:.1f} s, run {t['run_s']:.1f} s."]
+    return lines
 
 
 def per_sample_table(data: dict, per: dict) -> dict:
@@ -259,7 +326,8 @@ def per_sample_table(data: dict, per: dict) -> dict:
     cols["m1"], cols["m2"] = data["m1"], data["m2"]
     cols["payload_kg"] = data["payload"]
     for k in ("bound_Ts", "bound_limit", "inside_bound", "inside_bound_pointwise",
-              "pointwise_ratio_max", "assumption_held", "spec_met"):
+              "pointwise_ratio_max", "pointwise_first_crossing_s", "V0_upper",
+              "hemisphere_certified", "assumption_held", "spec_met"):
         cols[k] = per[k].astype(float) if per[k].dtype == bool else per[k]
     cols.update(uub.variate_columns(data))
     return cols

@@ -24,11 +24,13 @@ from jaxrobust import scenario as S
 def run_sweep(name: str, points: list[dict], *, samples: int = 32, seed: int = 0,
               uncertainty: float = 0.2, base: dict | None = None, robot: str | None = None,
               out="runs/sweeps", spec_p: float = 1e-3, chunk: int = 32,
-              progress: bool = True) -> dict:
-    """Run every point; ``points[k] = {"label": x, "overrides": {...}, "uncertainty": u}``.
+              progress: bool = True, reports: bool = False) -> dict:
+    """Run every point; ``points[k] = {"label": x, "overrides": {...}, "uncertainty": u,
+    "spec": {Spec field: value}}``.
 
     Writes ``OUT/NAME.csv`` and ``OUT/NAME.json`` (:func:`jaxrobust.report.write_sweep`)
-    and returns the columns.
+    and returns the columns. ``reports``: each point's folder also gets the Monte Carlo
+    report (:func:`jaxrobust.report.write_report`: ``report.md``, ``summary.json``, figures).
     """
     out = Path(out)
     rows = []
@@ -45,8 +47,12 @@ def run_sweep(name: str, points: list[dict], *, samples: int = 32, seed: int = 0
         data, timing, cfg = montecarlo.run(scn, spec, samples, seed, folder, chunk=chunk,
                                            progress=progress)
         summary, per = uub.analyse(scn, data, cfg, spec_p=spec_p)
+        if reports:
+            report.write_report(folder, scn, spec, data, summary, per, cfg, timing, seed)
         q = summary["quantiles"]
         u = summary["uub"]
+        c = summary["claims"]
+        cp = lambda name, c=c: c[name]["clopper_pearson_95"] if name in c else [np.nan] * 2
         rows.append({
             "label": pt["label"],
             "z_sup_p50": q["z_sup"]["p50"], "z_sup_p95": q["z_sup"]["p95"],
@@ -55,6 +61,19 @@ def run_sweep(name: str, points: list[dict], *, samples: int = 32, seed: int = 0
             "bound_p50": u["bound_at_Ts"]["p50"],
             "inside_bound": u["fraction_inside_bound"],
             "assumption_held": u["assumption_29_held_throughout"],
+            "inside_pointwise": u["fraction_inside_bound_pointwise"],
+            "inside_pointwise_ci_low": cp("inside_bound_pointwise")[0],
+            "inside_pointwise_ci_high": cp("inside_bound_pointwise")[1],
+            "pointwise_ratio_max": u["pointwise_ratio_max"].get("max", np.nan),
+            "z0_p50": u["z0"]["p50"], "z0_max": u["z0"]["max"],
+            "V0_upper_p50": u["V0_upper"]["p50"], "V0_upper_max": u["V0_upper"]["max"],
+            "V0_below_2": u["V0_below_2"] if u["V0_below_2"] is not None else np.nan,
+            "hemisphere_observed": (u["stayed_on_hemisphere"]
+                                    if u["stayed_on_hemisphere"] is not None else np.nan),
+            "hemisphere_certified": (u["hemisphere_certified"]
+                                     if u["hemisphere_certified"] is not None else np.nan),
+            "hemisphere_certified_ci_low": cp("hemisphere_certified")[0],
+            "hemisphere_certified_ci_high": cp("hemisphere_certified")[1],
             "spec_probability": summary["spec"]["probability"],
             "spec_ci_low": summary["spec"]["clopper_pearson_95"][0],
             "spec_ci_high": summary["spec"]["clopper_pearson_95"][1],

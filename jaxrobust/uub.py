@@ -29,6 +29,7 @@ from jaxrobust import rollout as ro
 
 N_RANDOM_CONFIGS = 64  # configurations for the eigenvalue bounds of M(q)
 CONFIG_SEED_OFFSET = 7919  # the configurations' PRNG key is seed + this
+WORST_SHOWN = 6  # samples drawn against their bound(t) (closest to it first)
 
 
 def mass_samples(plant, model, q0, seed: int):
@@ -87,6 +88,14 @@ def pointwise_check(z, bound, t, ok):
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = np.max(z / bound, axis=1)
     return ok & ~crossed, ratio, first
+
+
+def worst_pointwise(ratio, ok, k: int):
+    """Positions of the ``k`` non-stopped samples (``ok``) closest to, or furthest past,
+    Theorem 1's ``bound(t)``: the largest ``max_t ||z_q(t)|| / bound(t)`` first."""
+    ratio = np.where(np.asarray(ok, bool), np.nan_to_num(ratio, nan=np.inf), -np.inf)
+    order = np.argsort(-ratio, kind="stable")
+    return order[:min(k, int(np.sum(ok)))]
 
 
 def analyse(scn, data: dict, cfg: ro.RolloutConfig,
@@ -156,6 +165,9 @@ def analyse(scn, data: dict, cfg: ro.RolloutConfig,
         claims["hemisphere_certified"] = claim(
             certified, every, all_n + "; sufficient condition e_eta(0) >= 0, V(0) < 2, "
             "lambda2' eps / lambda3 < 2 and (29) held throughout (given the estimated m2)")
+        claims["V0_below_2"] = claim(
+            (V0u < 2.0) & e_eta0_ok, every, f"all {N} samples (a property of the start): the "
+            "certificate's start condition e_eta(0) >= 0 and V(0) <= lambda2' ||z_q(0)||^2 < 2")
     null_space = scn.model.dof > m_task
     if null_space:
         e_N = data["m_e_N_max"]
@@ -221,6 +233,14 @@ def analyse(scn, data: dict, cfg: ro.RolloutConfig,
             "inside_bound_where_29_failed": claims["inside_bound_where_29_failed"]["fraction"],
             "stayed_on_hemisphere": claims["stayed_on_hemisphere"]["fraction"] if pose else None,
             "hemisphere_certified": claims["hemisphere_certified"]["fraction"] if pose else None,
+            "z0": stats.quantiles(data["m_z0"]), "V0_upper": stats.quantiles(V0u),
+            "lambda2_eps_over_lambda3_max": float(np.max(c_ss)),
+            "V0_below_2": claims["V0_below_2"]["fraction"] if pose else None,
+            "pointwise_worst_samples": [
+                {"index": int(data["index"][j]), "ratio_max": float(pw_ratio[j]),
+                 "first_crossing_s": float(pw_first[j]), "z0": float(data["m_z0"][j]),
+                 "V0_upper": float(V0u[j])}
+                for j in worst_pointwise(pw_ratio, ok, WORST_SHOWN)],
             "ratio_empirical_over_bound": stats.quantiles(z_sup[ok] / bound_Ts[ok])
             if ok.any() else {},
             "spearman_assumption_ratio_vs_z_sup": rho29["rho"],
@@ -238,6 +258,8 @@ def analyse(scn, data: dict, cfg: ro.RolloutConfig,
         }
     summary["sensitivity"] = sensitivity(data, ok)
     per_sample = {"bound_Ts": bound_Ts, "bound_limit": bound_inf, "inside_bound": inside,
+                  "V0_upper": V0u, "hemisphere_certified": certified,
+                  "pointwise_first_crossing_s": pw_first,
                   "inside_bound_pointwise": inside_pw, "pointwise_ratio_max": pw_ratio,
                   "assumption_held": held, "spec_met": spec_met}
     return summary, per_sample
@@ -250,7 +272,7 @@ def V0_upper(data, m_task):
     return stats.lambda2(data["m2"], m_task) * data["m_z0"] ** 2
 
 
-def _column_names(key: str, shape) -> list[str]:
+def column_names(key: str, shape) -> list[str]:
     """Readable names for the flattened variates: ``mass_L3``, ``com_L2_z``, ``phi2_L1``."""
     name = key[2:]
     if len(shape) == 0:
@@ -276,7 +298,7 @@ def variate_columns(data: dict) -> dict:
             continue
         v = np.asarray(v)
         flat = v.reshape(v.shape[0], -1)
-        for name, col in zip(_column_names(k, v.shape[1:]), flat.T, strict=True):
+        for name, col in zip(column_names(k, v.shape[1:]), flat.T, strict=True):
             if np.ptp(col) > 0:
                 cols[name] = col
     return cols

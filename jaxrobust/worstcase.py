@@ -25,8 +25,10 @@ Algorithm (:func:`search`):
    ``T log sum_t exp(y_t / T)`` with ``T = temperature * max_t y_t`` (held constant in
    the gradient), over ``t >= T_s`` where the metric is "after the transient"; or
    (``surrogate="metric"``) the metric itself, whose gradient is that of its argmax
-   step. Progress is always judged on the true metric. A stopped sample scores
-   ``+inf``: a plant in the box for which the loop stops is the worst case.
+   step. A smooth metric (:data:`SMOOTH`: RMS ``||e_p||`` after ``T_s``, the tracking
+   cost ``int ||e_p||^2 dt``) is its own surrogate. Progress is always judged on the
+   true metric. A stopped sample scores ``+inf``: a plant in the box for which the loop
+   stops is the worst case.
 
 Rollouts: ``pool + starts * (iterations + 1)``; a gradient step costs several forward
 passes (reverse mode with ``jax.checkpoint``), which the timing reports.
@@ -54,6 +56,7 @@ if TYPE_CHECKING:
 # metric -> (trace of it at the trace times, "after the transient" only)
 METRICS = {"z_sup": ("z", True), "e_p_max": ("e_p", True), "tau_peak": ("tau_max", False),
            "assumption_ratio_max": ("ratio29", False)}
+SMOOTH = ("e_p_rms", "tracking_cost")  # smooth already: the surrogate is the metric itself
 SURROGATES = ("lse", "metric")
 NORMAL_BOX = 3.0  # a "normal" field's box half-width, in standard deviations
 NOT_BOX = ("inertia_axis", "orientation_axis", "noise_key")
@@ -77,7 +80,8 @@ class SearchConfig:
 
     def __post_init__(self):
         checks = (
-            ("metric", self.metric in METRICS, f"one of {', '.join(METRICS)}"),
+            ("metric", self.metric in (*METRICS, *SMOOTH),
+             f"one of {', '.join((*METRICS, *SMOOTH))}"),
             ("surrogate", self.surrogate in SURROGATES, f"one of {', '.join(SURROGATES)}"),
             ("starts", _int(self.starts) and self.starts >= 1, "an integer >= 1"),
             ("corners", _int(self.corners) and 0 <= self.corners <= self.starts,
@@ -152,7 +156,7 @@ def evaluate_function(scn: Scenario, spec: perturb.Spec, sc: SearchConfig,
     ``fixed`` the directions and noise key, ``arrays`` :func:`montecarlo.scenario_arrays`.
     ``aux``: the true metric, a score (``+inf`` if stopped), status, metrics, traces."""
     cfg = replace(montecarlo.mc_rollout_config(scn), checkpoint=checkpoint)
-    trace_name, after = METRICS[sc.metric]
+    trace_name, after = METRICS.get(sc.metric, (None, False))
 
     def f(v, fixed, a):
         model = a["model"]
@@ -161,7 +165,7 @@ def evaluate_function(scn: Scenario, spec: perturb.Spec, sc: SearchConfig,
         res = ro.rollout(plant, model, a["gains"], a["traj"], dist, init, cfg, scn.controller,
                          key=fixed["noise_key"], noise=a["noise"], obstacles=a["obstacles"])
         true = getattr(res.metrics, sc.metric)
-        if sc.surrogate == "metric":
+        if sc.surrogate == "metric" or sc.metric in SMOOTH:
             sur = true
         else:
             y = res.traces[trace_name]
@@ -177,7 +181,26 @@ def evaluate_function(scn: Scenario, spec: perturb.Spec, sc: SearchConfig,
     return f, cfg
 
 
-def _split(v: dict):
+def box_gradient(f, c: dict, h: dict):
+    """``g(u, fixed, arrays) -> (surrogate (B,), aux, d surrogate / d u)`` of a batch of
+    box points ``u`` (``name -> (B, ...)``, box units: ``x = c + h u``): each point's
+    gradient of its own surrogate, by one reverse pass over the batch's sum (the points
+    are independent). ``f``: :func:`evaluate_function` (``checkpoint=True``)."""
+
+    def total(u, fixed, a):
+        sur, aux = jax.vmap(lambda u_, fx: f(to_variates(u_, c, h), fx, a))(u, fixed)
+        return jnp.sum(sur), (sur, aux)
+
+    def g(u, fixed, a):
+        (_, (sur, aux)), grad = jax.value_and_grad(total, has_aux=True)(u, fixed, a)
+        return sur, aux, grad
+
+    return g
+
+
+def split(v: dict):
+    """``(box variates, fixed)``: the variates split into box coordinates and the
+    directions and noise key (:data:`NOT_BOX`)."""
     return ({k: x for k, x in v.items() if k not in NOT_BOX},
             {k: x for k, x in v.items() if k in NOT_BOX})
 
@@ -203,31 +226,23 @@ def search(scn: Scenario, spec: perturb.Spec, sc: SearchConfig = SearchConfig(),
         raise ConfigError(str(e)) from None
     arrays = montecarlo.scenario_arrays(scn)
     dtype = scn.init.q.dtype
-    n, n_dist = scn.model.dof, scn.disturbance.amplitude.shape[1]
+    n_dist = scn.disturbance.amplitude.shape[1]
     c, h = box(spec, scn.model, n_dist, dtype)
-    act = perturb.active(spec, scn.model, dtype)
     S_ = sc.starts
     R = sc.rollouts if sc.random_comparison else sc.pool
     f_eval, cfg = evaluate_function(scn, spec, sc, checkpoint=False)
     f_grad, _ = evaluate_function(scn, spec, sc, checkpoint=True)
     jit = lambda fn: jax.jit(fn, compiler_options=compiler_options)
 
-    def draws(i):
-        v = perturb.variates(spec, sc.seed, i, n, n_dist, dtype)
-        return {k: x * act[k] if k in act else x for k, x in v.items()}
-
-    draws_b = jax.jit(jax.vmap(draws))
+    draws_b = jax.jit(jax.vmap(lambda i: perturb.sample_variates(spec, sc.seed, i, scn.model,
+                                                                 n_dist, dtype)))
     forward = jit(jax.vmap(lambda v, fx, a: f_eval(v, fx, a)[1], in_axes=(0, 0, None)))
     opt = optax.adam(sc.lr)
-
-    def batch_loss(u, fixed, a):
-        sur, aux = jax.vmap(lambda u_, fx: f_grad(to_variates(u_, c, h), fx, a),
-                            in_axes=(0, 0))(u, fixed)
-        return -jnp.sum(sur), (sur, aux)
+    gradient = box_gradient(f_grad, c, h)
 
     def step(u, state, fixed, a):
-        (_, (sur, aux)), g = jax.value_and_grad(batch_loss, has_aux=True)(u, fixed, a)
-        g = jax.tree_util.tree_map(lambda x: jnp.where(jnp.isfinite(x), x, 0.0), g)
+        sur, aux, g = gradient(u, fixed, a)  # ascent: minimise -surrogate
+        g = jax.tree_util.tree_map(lambda x: jnp.where(jnp.isfinite(x), -x, 0.0), g)
         upd, state = opt.update(g, state, u)
         u = jax.tree_util.tree_map(lambda x: jnp.clip(x, -1.0, 1.0), optax.apply_updates(u, upd))
         return u, state, sur, aux
@@ -243,7 +258,7 @@ def search(scn: Scenario, spec: perturb.Spec, sc: SearchConfig = SearchConfig(),
     compiled_fwd = None
     for b in range(n_batches):
         v_all = draws_b(jnp.asarray(idx[b], jnp.int32))
-        v, fixed = _split(v_all)
+        v, fixed = split(v_all)
         if compiled_fwd is None:
             tc = time.perf_counter()
             compiled_fwd = forward.lower(v, fixed, arrays).compile()
@@ -269,12 +284,12 @@ def search(scn: Scenario, spec: perturb.Spec, sc: SearchConfig = SearchConfig(),
     v_corner = draws_b(jnp.arange(R, R + sc.corners, dtype=jnp.int32)) if sc.corners else None
     u_parts, fixed_parts, labels = [], [], []
     if n_rand:
-        vp, fp = _split(v_pool)
+        vp, fp = split(v_pool)
         u_parts.append(jax.vmap(lambda v_: to_box(v_, c, h))(vp))
         fixed_parts.append(fp)
         labels += [f"random sample {int(i)}" for i in order]
     if sc.corners:
-        _, fc = _split(v_corner)
+        _, fc = split(v_corner)
         key = jax.random.PRNGKey(sc.seed + 104729)
         signs = {}
         for j, (k, x) in enumerate(c.items()):
@@ -358,11 +373,13 @@ def _plant_and_eigen_bounds(scn, spec, v, seed):
 def reference(metric: str, best: dict, scn) -> dict:
     """What the metric is compared against: Theorem 1's bound (``z_sup``, ``e_p_max``),
     (29)'s threshold 1 (``assumption_ratio_max``) or the largest torque limit."""
-    if metric in ("z_sup", "e_p_max"):
+    if metric in ("z_sup", "e_p_max", "e_p_rms"):
         return {"name": "Theorem 1 bound at T_s (worst plant)",
                 "value": best["theorem"]["bound_at_Ts"]}
     if metric == "assumption_ratio_max":
         return {"name": "(29) holds while the ratio <= 1", "value": 1.0}
+    if metric == "tracking_cost":
+        return {"name": "none (int ||e_p||^2 dt has no bound of its own)", "value": float("nan")}
     return {"name": "largest torque limit", "value": float(np.max(np.asarray(scn.plant.tau_max)))}
 
 
