@@ -442,8 +442,8 @@ def _monte_carlo(scn, spec, st: dict, out: Path, *, merge_only: bool = False,
         metric = st.get("gradient_metric", "e_p_rms")
         print(f"gradient sensitivity: d {metric} / d u at the first {n_grad} samples "
               "(reverse mode, one more compile) ...", flush=True)
-        summary["gradient_sensitivity"] = dgsm.summarise(scn, spec, st["seed"], n_grad, metric,
-                                                         data=data, progress=progress)
+        res = dgsm.gradients(scn, spec, st["seed"], n_grad, metric, progress=progress)
+        summary["gradient_sensitivity"] = dgsm.summarise(res, data)
     report.write_report(out, scn, spec, data, summary, per, cfg, timing, st["seed"],
                         worst_traces=not st.get("no_worst_traces", False))
     u, c = summary["uub"], summary["claims"]

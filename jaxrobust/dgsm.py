@@ -151,13 +151,12 @@ def measures(res: dict) -> dict:
             "rows": rows, "timing": res["timing"]}
 
 
-def summarise(scn, spec: perturb.Spec, seed: int, samples: int, metric: str = "e_p_rms",
-              data: dict | None = None, **kw) -> dict:
-    """:func:`gradients` then :func:`measures`; with the Monte Carlo's ``data``, also the
-    largest relative difference between the gradient program's metric and the Monte
-    Carlo's for the same samples (they are the same rollouts)."""
-    res = gradients(scn, spec, seed, samples, metric, **kw)
+def summarise(res: dict, data: dict | None = None) -> dict:
+    """:func:`measures` of :func:`gradients`' result ``res``; with the Monte Carlo's
+    ``data``, also the largest relative difference between the gradient program's metric
+    and the Monte Carlo's for the same samples (they are the same rollouts)."""
     out = measures(res)
+    metric = res["metric_name"]
     if data is not None and f"m_{metric}" in data:
         pos = {int(i): j for j, i in enumerate(np.asarray(data["index"]))}
         both = np.asarray([int(i) in pos for i in res["index"]])

@@ -63,14 +63,14 @@ def write_report(out, scn, spec, data, summary, per, cfg, timing, seed,
             out / "pointwise_bound.png",
             title=f"Theorem 1 pointwise: ||z_q(t)|| over bound(t), {ok.sum()} samples "
                   "(inside while < 1)")
-        worst = uub.worst_pointwise(per["pointwise_ratio_max"], ok, uub.WORST_SHOWN)
+        worst = uub.worst_pointwise(per["pointwise_ratio_max_t_gt_0"], ok, uub.WORST_SHOWN)
         figs["pointwise_bound_worst"] = plots.against_bound(
             tb, data["trace_z"][worst], bound_t[worst],
-            [f"#{data['index'][j]}: z(0) {data['m_z0'][j]:.2g}, max z/bound "
-             f"{per['pointwise_ratio_max'][j]:.2g}" for j in worst],
+            [f"#{data['index'][j]}: z(0) {data['m_z0'][j]:.2g}, max_(t>0) z/bound "
+             f"{per['pointwise_ratio_max_t_gt_0'][j]:.2g}" for j in worst],
             out / "pointwise_bound_worst.png",
-            title=f"The {len(worst)} samples closest to Theorem 1's bound(t) (transient from "
-                  "V(0) <= lambda2' ||z_q(0)||^2 included)")
+            title=f"The {len(worst)} samples closest to Theorem 1's bound(t) for t > 0\n"
+                  "(bound from V(0) <= lambda2' ||z_q(0)||^2: the transient included)")
     bound_med = float(np.median(per["bound_Ts"]))
     figs["bound_histogram"] = plots.histogram(
         data["m_z_sup"][ok], out / "ultimate_bound_histogram.png",
@@ -227,8 +227,9 @@ def render_report(scn, s, cfg) -> str:
                                                f" in {ci(c['V0_below_2'])}"
                                                if "V0_below_2" in c else "")
             + f"; lambda2' eps / lambda3 <= {_fmt(u['lambda2_eps_over_lambda3_max'])}",
-            "- closest to bound(t) (`pointwise_bound_worst.png`): " + "; ".join(
-                f"#{w['index']} max z/bound {_fmt(w['ratio_max'])}"
+            "- closest to bound(t) for t > 0 (`pointwise_bound_worst.png`; at t = 0 the ratio "
+            "is sqrt(lambda1 / lambda2') by construction): " + "; ".join(
+                f"#{w['index']} max_(t>0) z/bound {_fmt(w['ratio_max_t_gt_0'])}"
                 + (f" (first crossing {w['first_crossing_s']:.3g} s)"
                    if np.isfinite(w["first_crossing_s"]) else "")
                 for w in u["pointwise_worst_samples"])]

@@ -92,7 +92,8 @@ def pointwise_check(z, bound, t, ok):
 
 def worst_pointwise(ratio, ok, k: int):
     """Positions of the ``k`` non-stopped samples (``ok``) closest to, or furthest past,
-    Theorem 1's ``bound(t)``: the largest ``max_t ||z_q(t)|| / bound(t)`` first."""
+    Theorem 1's ``bound(t)``: the largest ``ratio`` first (e.g. ``max_{t > 0} ||z_q(t)|| /
+    bound(t)``: at ``t = 0`` the ratio is ``sqrt(lambda1 / lambda2')`` by construction)."""
     ratio = np.where(np.asarray(ok, bool), np.nan_to_num(ratio, nan=np.inf), -np.inf)
     order = np.argsort(-ratio, kind="stable")
     return order[:min(k, int(np.sum(ok)))]
@@ -130,6 +131,7 @@ def analyse(scn, data: dict, cfg: ro.RolloutConfig,
     inside = ok & (z_sup <= bound_Ts)
     t_tr, bound_t = bound_curve(scn, data, cfg)
     inside_pw, pw_ratio, pw_first = pointwise_check(data["trace_z"], bound_t, t_tr, ok)
+    _, pw_ratio_t, _ = pointwise_check(data["trace_z"][:, 1:], bound_t[:, 1:], t_tr[1:], ok)
     held = ok & (data["m_assumption_frac"] >= 1.0)
     pose = m_task == 6
     hemisphere = ok & (data["m_e_eta_min"] >= 0)
@@ -238,9 +240,10 @@ def analyse(scn, data: dict, cfg: ro.RolloutConfig,
             "V0_below_2": claims["V0_below_2"]["fraction"] if pose else None,
             "pointwise_worst_samples": [
                 {"index": int(data["index"][j]), "ratio_max": float(pw_ratio[j]),
+                 "ratio_max_t_gt_0": float(pw_ratio_t[j]),
                  "first_crossing_s": float(pw_first[j]), "z0": float(data["m_z0"][j]),
                  "V0_upper": float(V0u[j])}
-                for j in worst_pointwise(pw_ratio, ok, WORST_SHOWN)],
+                for j in worst_pointwise(pw_ratio_t, ok, WORST_SHOWN)],
             "ratio_empirical_over_bound": stats.quantiles(z_sup[ok] / bound_Ts[ok])
             if ok.any() else {},
             "spearman_assumption_ratio_vs_z_sup": rho29["rho"],
@@ -259,7 +262,7 @@ def analyse(scn, data: dict, cfg: ro.RolloutConfig,
     summary["sensitivity"] = sensitivity(data, ok)
     per_sample = {"bound_Ts": bound_Ts, "bound_limit": bound_inf, "inside_bound": inside,
                   "V0_upper": V0u, "hemisphere_certified": certified,
-                  "pointwise_first_crossing_s": pw_first,
+                  "pointwise_first_crossing_s": pw_first, "pointwise_ratio_max_t_gt_0": pw_ratio_t,
                   "inside_bound_pointwise": inside_pw, "pointwise_ratio_max": pw_ratio,
                   "assumption_held": held, "spec_met": spec_met}
     return summary, per_sample

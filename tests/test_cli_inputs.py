@@ -61,3 +61,14 @@ def test_float32_step_count_and_a_run_that_fits(capsys, tmp_path, no_build):
                                itemsize=8)
     assert est["trace_points"] == 2000 and est["bytes"] < 1e6
     budget.check({"duration": 20.0, "dt": 2.5e-4}, est, what="1 sample", itemsize=8)
+
+
+def test_gradient_sensitivity_flag_is_checked_at_the_boundary(capsys, tmp_path, no_build):
+    out = str(tmp_path / "o")
+    _refused(capsys, ["montecarlo", "--gradient-sensitivity", "1", "--out", out],
+             "--gradient-sensitivity = 1", "0 (off) or an integer >= 2")
+    _refused(capsys, ["montecarlo", "--gradient-sensitivity", "-3", "--out", out],
+             "--gradient-sensitivity = -3")
+    _refused(capsys, ["montecarlo", "--samples", "8", "--gradient-sensitivity", "9", "--out",
+                      out], "--gradient-sensitivity = 9", "at most --samples = 8")
+    assert not (tmp_path / "o").exists()
