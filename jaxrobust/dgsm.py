@@ -99,6 +99,7 @@ def gradients(scn, spec: perturb.Spec, seed: int, samples: int, metric: str = "e
             print(f"  gradient samples: {min((b + 1) * batch, samples)}/{samples}", flush=True)
     out = jax.tree_util.tree_map(lambda *x: np.concatenate(x)[:samples], *parts)
     kind = {k: getattr(spec, "inertia" if k == "inertia_tilt" else k).kind for k in c}
+    kind["payload"] = "uniform"  # drawn U(0, level) whatever its kind (perturb.variates)
     return {**out, "index": np.arange(samples), "half_width": jax.device_get(h),
             "kind": kind, "metric_name": metric, "stop_mask": cfg.stop_mask,
             "timing": timing}
