@@ -131,7 +131,9 @@ def analyse(scn, data: dict, cfg: ro.RolloutConfig,
     inside = ok & (z_sup <= bound_Ts)
     t_tr, bound_t = bound_curve(scn, data, cfg)
     inside_pw, pw_ratio, pw_first = pointwise_check(data["trace_z"], bound_t, t_tr, ok)
-    _, pw_ratio_t, _ = pointwise_check(data["trace_z"][:, 1:], bound_t[:, 1:], t_tr[1:], ok)
+    after0 = slice(1, None) if len(t_tr) > 1 else slice(None)  # t > 0 (t = 0 is fixed)
+    _, pw_ratio_t, _ = pointwise_check(data["trace_z"][:, after0], bound_t[:, after0],
+                                       t_tr[after0], ok)
     held = ok & (data["m_assumption_frac"] >= 1.0)
     pose = m_task == 6
     hemisphere = ok & (data["m_e_eta_min"] >= 0)
