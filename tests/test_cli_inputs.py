@@ -73,3 +73,14 @@ def test_compile_cache_folder_follows_the_environment(tmp_path):
         assert compile_cache_dir(home | {CACHE_ENV: off}) is None, off
     # JAX reads its own variable: the tools then leave the cache to it.
     assert compile_cache_dir(home | {"JAX_COMPILATION_CACHE_DIR": "/j", CACHE_ENV: "/m"}) is None
+
+
+def test_gradient_sensitivity_flag_is_checked_at_the_boundary(capsys, tmp_path, no_build):
+    out = str(tmp_path / "o")
+    _refused(capsys, ["montecarlo", "--gradient-sensitivity", "1", "--out", out],
+             "--gradient-sensitivity = 1", "0 (off) or an integer >= 2")
+    _refused(capsys, ["montecarlo", "--gradient-sensitivity", "-3", "--out", out],
+             "--gradient-sensitivity = -3")
+    _refused(capsys, ["montecarlo", "--samples", "8", "--gradient-sensitivity", "9", "--out",
+                      out], "--gradient-sensitivity = 9", "at most --samples = 8")
+    assert not (tmp_path / "o").exists()
