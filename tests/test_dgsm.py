@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import assert_close, fast_compiler_options, fast_jit
+from conftest import assert_close
 
 from jaxrobust import dgsm, montecarlo, perturb, report, uub, worstcase
 from jaxrobust import scenario as S
@@ -39,8 +39,7 @@ def mc(scn, spec, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def grads(scn, spec):
-    return dgsm.gradients(scn, spec, SEED, N, "e_p_rms", batch=N,
-                          compiler_options=fast_compiler_options())
+    return dgsm.gradients(scn, spec, SEED, N, "e_p_rms", batch=N)
 
 
 def test_gradients_equal_central_differences(scn, spec, grads):
@@ -62,7 +61,7 @@ def test_gradients_equal_central_differences(scn, spec, grads):
             p[k] = p[k].at[i].add(s * step)
     U = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *pts)
     arrays = montecarlo.scenario_arrays(scn)
-    J = fast_jit(jax.vmap(lambda u: f(worstcase.to_variates(u, c, h), fixed, arrays)[0]))(U)
+    J = jax.jit(jax.vmap(lambda u: f(worstcase.to_variates(u, c, h), fixed, arrays)[0]))(U)
     J = np.asarray(J)
     fd = (J[0::2] - J[1::2]) / (2 * step)
     ad = np.asarray([grads["grad"][k][0][i] for k, i in coords])
