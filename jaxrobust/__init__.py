@@ -16,7 +16,7 @@ change. Imports are lazy (``import jaxrobust`` does not start JAX):
   ``kinematics``, ``dynamics``, ``trajectory``, ``subtasks``, ``controller``,
   ``disturbance``, ``rollout``; ``config`` (schema and the paper's defaults, no
   JAX), ``scenario``, ``perturb``, ``stiffness``, ``simulate``, ``montecarlo``,
-  ``uub``, ``stats``, ``tune``, ``worstcase``, ``sweep``; ``io``, ``report``,
+  ``uub``, ``stats``, ``tune``, ``worstcase``, ``compare``, ``sweep``; ``io``, ``report``,
   ``plots``, ``cli``.
 """
 
@@ -28,8 +28,8 @@ __version__ = "0.1.0"
 
 _MODULES = ("quaternion", "robots", "kinematics", "dynamics", "trajectory", "subtasks",
             "controller", "disturbance", "rollout", "config", "scenario", "perturb",
-            "stiffness", "simulate", "montecarlo", "uub", "stats", "tune", "worstcase", "sweep",
-            "io", "report", "plots", "cli", "interop")
+            "stiffness", "simulate", "montecarlo", "uub", "stats", "tune", "worstcase", "compare",
+            "sweep", "io", "report", "plots", "cli", "interop")
 _NAMES = {
     "ConfigError": ("config", "ConfigError"),
     "Scenario": ("scenario", "Scenario"),

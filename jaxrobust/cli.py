@@ -1,5 +1,5 @@
 """``jaxrobust`` command line: simulate, selfmotion, montecarlo (and merge), tune,
-worstcase.
+worstcase, compare.
 
 The CLI holds no numerics: it parses arguments, checks them (:func:`check_args`,
 one table of every flag's range, and the memory a run needs,
@@ -81,6 +81,24 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--wait-timeout", type=float, default=600.0, metavar="S",
                    help="seconds to wait for the coordinator to come up, and (process 0) for "
                         "a lost process to be restarted with --resume (default 600)")
+    s = sub.add_parser("compare", help="baseline controllers on the same samples: one Monte "
+                       "Carlo per law, identical plants, disturbances and starts")
+    _common(s, "runs/compare")
+    s.add_argument("--laws", default="robust,no_robust,pd_gravity,computed_torque",
+                   help="comma-separated control laws (default all: robust = the paper's "
+                        "(28), no_robust, pd_gravity, computed_torque)")
+    s.add_argument("--samples", type=int, default=256)
+    s.add_argument("--uncertainty", type=float, default=0.2)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--chunk", type=int, default=2048,
+                   help="largest number of samples per compiled batch (default 2048)")
+    s.add_argument("--resume", action="store_true",
+                   help="continue an interrupted comparison in --out")
+    s.add_argument("--spec-p", type=float, default=1e-3,
+                   help="spec: ||e_p|| after T_s below this (m) for the success probability")
+    s.add_argument("--plant-set", choices=["nominal", "akb"],
+                   help="parameter set the plants start from (as for montecarlo)")
+    s.add_argument("--no-progress", action="store_true")
     s = sub.add_parser("merge", help="merge a finished (multi-process) Monte Carlo run in "
                                      "--out into its report, running nothing")
     s.add_argument("--out", default="runs/montecarlo",
@@ -461,6 +479,41 @@ def cmd_worstcase(args) -> int:
     return 0
 
 
+def cmd_compare(args) -> int:
+    import time
+
+    from jaxrobust import compare, report
+    check_args(args)
+    laws = compare.check_laws(args.laws)
+    conf = _resolve(args)
+    _mc_memory(args, conf, args.samples, args.chunk)
+    scn = _build(args, conf)
+    spec = _spec(scn, args.uncertainty, args.plant_set)
+    out = Path(args.out)
+    print(f"comparison: {', '.join(laws)} on {scn.model.name} ({scn.controller.task} task), "
+          f"{args.samples} identical samples each, uncertainty {args.uncertainty:.0%}, seed "
+          f"{args.seed} -> {out}", flush=True)
+    t0 = time.perf_counter()
+    res = compare.run(scn, spec, laws, args.samples, args.seed, out, chunk=args.chunk,
+                      spec_p=args.spec_p, resume=args.resume, progress=not args.no_progress)
+    r = scn.rollout
+    meta = {"robot": scn.model.name, "task": scn.controller.task, "samples": args.samples,
+            "uncertainty": args.uncertainty, "plant_set": spec.plant_set, "seed": args.seed,
+            "duration": r.duration, "dt": r.dt, "settle_time": r.settle_time,
+            "spec_p": args.spec_p, "laws": list(laws), "wall_s": time.perf_counter() - t0}
+    doc = report.write_comparison(out, spec, res, meta)
+    for row in doc["rows"]:
+        sp = row["spec_met"]
+        print(f"{row['law']:>15}: median max||e_p|| after T_s {row['e_p_max_p50']:.3g} m "
+              f"(max {row['e_p_max_max']:.3g}), median sup||z_q|| {row['z_sup_p50']:.3g}, "
+              f"peak torque max {row['tau_peak_max']:.3g} N m, P(spec) {sp['k']}/{sp['n']}, "
+              f"stopped {row['stopped']}, wall {row['wall_s']:.0f} s")
+    print(f"identical samples across laws: {doc['settings']['same_samples']['identical']}; "
+          f"wrote {out / 'comparison.md'}, comparison.csv, comparison.json, "
+          f"comparison_envelopes.png ({doc['settings']['wall_s']:.0f} s)")
+    return 0
+
+
 def cmd_tune(args) -> int:
     import time
 
@@ -528,7 +581,7 @@ def cmd_tune(args) -> int:
 
 COMMANDS = {"simulate": cmd_simulate, "selfmotion": cmd_selfmotion,
             "montecarlo": cmd_montecarlo, "merge": cmd_merge, "tune": cmd_tune,
-            "worstcase": cmd_worstcase}
+            "worstcase": cmd_worstcase, "compare": cmd_compare}
 
 
 def main(argv=None) -> int:

@@ -40,6 +40,8 @@ DOF = {"puma560": 6, "panda": 7}
 # subtasks.CRITERIA) are tested to hold exactly these (tests/test_config.py).
 TASKS = ("pose", "position")
 CRITERIA = ("manipulability", "joint_limits", "obstacles")
+# The paper's law (28) and the baselines (jaxrobust.controller.LAWS, tested equal).
+LAWS = ("robust", "no_robust", "pd_gravity", "computed_torque")
 # Franka's ready pose, deg (jaxrobust.robots.panda.Q_READY in rad, tested equal).
 PANDA_READY_DEG = (0.0, -45.0, 0.0, -135.0, 0.0, 90.0, 45.0)
 
@@ -107,7 +109,7 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "criteria": F("names", [], CRITERIA),
         "adaptive_joint_limits": F("bool", False),
         "damping": F("float", 0.0, _nonneg, ">= 0"),
-        "robust": F("bool", True),
+        "law": F("choice", "robust", LAWS),
     },
     "gains": {  # (51); the order is Gains' field order
         "K_p": F("vec3", [18.0, 18.0, 20.0], _pos, "3 numbers > 0, 1/s"),
@@ -205,6 +207,10 @@ def _merge(base: dict, over: dict) -> dict:
         if not isinstance(vals, dict):
             raise ConfigError(f"[{sec}] must be a table of keys")
         for key, v in vals.items():
+            if sec == "controller" and key == "robust":
+                raise ConfigError("controller.robust was replaced by controller.law: "
+                                  "robust = false is law = \"no_robust\"; allowed laws: "
+                                  + ", ".join(LAWS))
             if key not in SCHEMA[sec]:
                 raise ConfigError(
                     f"unknown key {sec}.{key}; allowed in [{sec}]: {', '.join(SCHEMA[sec])}")

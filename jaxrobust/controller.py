@@ -27,6 +27,37 @@ singularities but breaks ``J J^+ = I`` and hence (22) by ``O(lambda^2)``).
 The robust bound is ``rho_q = rho[0] + rho[1] ||z_q|| + rho[2] ||z_q||^2``: the
 paper's constant ``rho = 8`` is ``rho = (8, 0, 0)``; (29) asks for a function
 that grows with the state.
+
+Baselines (``ControllerConfig.law``, :data:`LAWS`), for comparisons on the same
+samples; each re-uses the same ``qd_r``, ``r_q = qd_r - qd`` (23) and errors, and
+the nominal model only:
+
+* ``"robust"``: (28), the paper's law;
+* ``"no_robust"``: (28) without its robust term,
+  ``tau = W theta_hat + K_q r_q + J_ex^T [e_p; e_eps]``;
+* ``"pd_gravity"``: PD plus gravity compensation,
+  ``tau = G^(q) + K_q r_q + J_ex^T [e_p; e_eps]``: (28) without the inertial,
+  Coriolis and friction feed-forward of (26) and without the robust term. ``r_q``
+  holds the velocity error ``J^+ (pd_d + K_p e_p) - qd`` (pose: with
+  ``omega_d - K_o e_eps``), so ``K_q r_q`` is the "D" on the task's reference velocity
+  and ``J_ex^T [e_p; e_eps]`` the "P" in task space, the terms (37) pairs with ``V_o``;
+* ``"computed_torque"``: inverse dynamics of the nominal model on the reference
+  acceleration ``qdd_r + Lambda r_q``,
+  ``tau = M^(q) (qdd_r + Lambda r_q) + C^(q, qd) qd + G^(q) + F^(qd)``, one classical
+  Newton-Euler pass (:func:`jaxrobust.dynamics.reference_torque_terms` with
+  ``qd_r = qd``). On the nominal plant (no disturbance) the loop is exactly
+  ``d r_q / dt = -Lambda r_q`` (``M (qdd - qdd_r - Lambda r_q) = 0``), and ``r_q -> 0``
+  gives ``de_p/dt = -K_p e_p`` (and ``K_o`` on ``e_eps``) through (23). The gain is
+  ``Lambda = diag(M^(q))^{-1} K_q``, per joint at the current ``q``: the diagonal of
+  its feedback torque ``M^ Lambda r_q`` is then exactly the ``K_q r_q`` of (28), so
+  the two laws spend the same feedback per joint; where (28) decays ``r_q`` at about
+  ``K_q,i / M_ii`` through ``M d r_q/dt = -(C + K_q) r_q - J_ex^T e`` (its nominal
+  closed loop, (37)), computed torque decays it at exactly that rate, decoupled, and
+  has no ``J_ex^T`` term and no robust term.
+
+Only ``tau`` differs between the laws: ``W_hat`` (the nominal ``W theta_hat`` of (26))
+and ``rho_q`` are computed for all, so the (29) check of the rollout measures the
+same plant-model mismatch whichever law runs.
 """
 
 from __future__ import annotations
@@ -46,6 +77,8 @@ from jaxrobust.config import PAPER
 from jaxrobust.robots.model import Robot
 
 TASKS = {"pose": 6, "position": 3}
+# The control laws (module docstring); config.LAWS holds the same names (tested).
+LAWS = ("robust", "no_robust", "pd_gravity", "computed_torque")
 
 
 @jax.tree_util.register_dataclass
@@ -86,16 +119,19 @@ class ControllerConfig:
     ``task``: ``"pose"`` (m = 6, the paper) or ``"position"`` (m = 3).
     ``criteria``: names from :data:`jaxrobust.subtasks.CRITERIA`, in the order of
     ``Gains.weights``. ``damping``: pseudo-inverse damping ``lambda`` (0 = exact).
-    ``robust``: include the robust term of (28).
+    ``law``: one of :data:`LAWS` (module docstring): ``"robust"`` is (28), the others
+    the baselines.
     """
 
     task: str = "pose"
     criteria: tuple[str, ...] = ()
     adaptive_joint_limits: bool = False
     damping: float = 0.0
-    robust: bool = True
+    law: str = "robust"
 
     def __post_init__(self):
+        if self.law not in LAWS:
+            raise ValueError(f"law must be one of {LAWS}, got {self.law!r}")
         if self.task not in TASKS:
             raise ValueError(f"task must be one of {tuple(TASKS)}, got {self.task!r}")
         for c in self.criteria:
@@ -107,6 +143,11 @@ class ControllerConfig:
     @property
     def m(self) -> int:
         return TASKS[self.task]
+
+    @property
+    def robust(self) -> bool:
+        """Whether the law has the robust term of (28)."""
+        return self.law == "robust"
 
 
 class Reference(NamedTuple):
@@ -256,14 +297,30 @@ def law(model: Robot, prep: Prepared, gains: Gains, cfg: ControllerConfig, traj,
     W_hat = la.materialize([W[j] + F[j] for j in range(n)])
     err = task_error_terms(cfg, e_p, e_phi)
     rho = rho_q(gains, la.safe_norm_seq(r_q + err))
+    tau = la.materialize(_torque(cfg, gains, dp, ch, inert, cols, e_p, e_phi, r_q, qd, qdd_r,
+                                 W_hat, F, rho))
+    return Law(tau, e_p, e_phi, r_q, qd_r, qdd_r, W_hat, rho, g, cols, factor, ch)
+
+
+def _torque(cfg: ControllerConfig, gains: Gains, dp, ch, inert, cols, e_p, e_phi, r_q, qd,
+            qdd_r, W_hat, F, rho) -> list:
+    """``tau`` of ``cfg.law`` (module docstring), ``n`` scalars, from the law's common
+    terms: ``W_hat`` = ``W theta_hat`` of (26), ``F`` = ``F^(qd)``, ``rho`` = ``rho_q``."""
+    n = len(r_q)
+    if cfg.law == "computed_torque":
+        # Lambda = diag(M^)^{-1} K_q: the diagonal of M^ Lambda r_q is K_q r_q.
+        M = dynamics.composite_mass_matrix(dp, ch, inert)
+        a = [qdd_r[j] + gains.K_q[j] * r_q[j] / M[j][j] for j in range(n)]
+        ID = dynamics.reference_torque_terms(dp, ch, inert, qd, qd, a)  # M^ a + C^ qd + G^
+        return [ID[j] + F[j] for j in range(n)]
     # J_ex^T [e_p; e_eps] with J_ex = diag(I, -I) J (pose) or J_p (position).
     err_ex = list(e_p) + [-e for e in e_phi[1:]] if cfg.m == 6 else list(e_p)
-    tau = [W_hat[j] + gains.K_q[j] * r_q[j] + la.dotn(cols[j], err_ex) for j in range(n)]
-    if cfg.robust:
+    ff = dynamics.gravity_terms(dp, ch, inert) if cfg.law == "pd_gravity" else W_hat
+    tau = [ff[j] + gains.K_q[j] * r_q[j] + la.dotn(cols[j], err_ex) for j in range(n)]
+    if cfg.law == "robust":
         gain = rho**2 / (la.safe_norm_seq(r_q) * rho + gains.eps)
         tau = [tau[j] + r_q[j] * gain for j in range(n)]
-    tau = la.materialize(tau)
-    return Law(tau, e_p, e_phi, r_q, qd_r, qdd_r, W_hat, rho, g, cols, factor, ch)
+    return tau
 
 
 def task_error_terms(cfg: ControllerConfig, e_p, e_phi) -> list:

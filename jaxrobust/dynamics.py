@@ -9,6 +9,7 @@ materialised once per link (:func:`jaxrobust._linalg.materialize`):
 * :func:`inverse_dynamics` is the recursive Newton-Euler algorithm (RNEA):
   velocities and accelerations outward, forces and moments inward, moments
   taken about each joint's axis point. Gravity enters as a base acceleration.
+* :func:`gravity_terms` is ``G(q)`` from the subtrees' first moments (no pass).
 * :func:`mass_matrix` is the composite-rigid-body form (one column per joint:
   the force and moment that a unit acceleration of that joint alone needs),
   plus the reflected rotor inertia on the diagonal.
@@ -219,6 +220,25 @@ def gravity(robot: Robot, q):
     """Gravity torque ``G(q)`` ``(n,)`` N m."""
     z = jnp.zeros_like(q)
     return inverse_dynamics(robot, q, z, z)
+
+
+def gravity_terms(dp: DynParams, ch: kinematics.Chain, inert: Inertials):
+    """``G(q)`` as ``n`` scalars from the frames and inertials, without a Newton-Euler pass:
+    joint ``j`` holds the weight of links ``j..n-1``, ``G_j = z_j . (h_j x (-g))`` with the
+    subtree's first moment about the axis point ``h_j = sum_{i >= j} m_i c_i - (sum m_i) s_j``
+    (accumulated from the tip)."""
+    n = len(ch.axis)
+    minus_g = la.scale3(-1.0, la.vec3(dp.gravity))
+    tau = [None] * n
+    m_c = mc_c = None
+    for j in reversed(range(n)):
+        m_j, mc_j = inert.mass[j], la.scale3(inert.mass[j], inert.c[j])
+        if m_c is not None:
+            m_j, mc_j = m_j + m_c, la.add3(mc_j, mc_c)
+        m_c, mc_c = la.materialize((m_j, mc_j))
+        h = la.sub3(mc_c, la.scale3(m_c, ch.axis_point[j]))
+        tau[j] = la.dot3(ch.axis[j], la.cross3(h, minus_g))
+    return tau
 
 
 def composite_mass_matrix(dp: DynParams, ch: kinematics.Chain, inert: Inertials):

@@ -108,30 +108,33 @@ def self_motion(on, off, path, robot=""):
     return _save(fig, path)
 
 
-def _band(ax, t, x, label=""):
-    """Median, 5-95 % band and (dotted) max over the rows of ``x (n_samples, n_t)``."""
+def _band(ax, t, x, label="", band=True):
+    """Median, 5-95 % band (``band``) and (dotted) max over the rows of ``x (n_samples, n_t)``."""
     x = np.where(np.isfinite(x), x, np.nan)
     q05, q50, q95 = np.nanpercentile(x, [5, 50, 95], axis=0)
     pre = f"{label} " if label else ""
     line, = ax.plot(t, np.maximum(q50, 1e-16), label=f"{pre}median")
-    ax.fill_between(t, np.maximum(q05, 1e-16), np.maximum(q95, 1e-16), alpha=0.3,
-                    color=line.get_color(), label=f"{pre}5-95 %")
+    if band:
+        ax.fill_between(t, np.maximum(q05, 1e-16), np.maximum(q95, 1e-16), alpha=0.3,
+                        color=line.get_color(), label=f"{pre}5-95 %")
     ax.plot(t, np.maximum(np.nanmax(x, axis=0), 1e-16), ":", color=line.get_color(), lw=0.8,
             label=f"{pre}max")
 
 
-def envelopes(t, series: dict, path, title="Error envelopes over samples", groups=None):
+def envelopes(t, series: dict, path, title="Error envelopes over samples", groups=None,
+              bands=True):
     """``series[name] = (n_samples, n_t)``: median, 5-95 % band and max over samples.
 
     ``groups = {label: series}`` instead draws several sets (e.g. before / after tuning)
-    on the same axes, one colour each."""
+    on the same axes, one colour each; ``bands=False`` leaves out the 5-95 % bands (many
+    groups)."""
     groups = {"": series} if groups is None else groups
     names = list(next(iter(groups.values())))
     fig, axes = plt.subplots(len(names), 1, figsize=(7, 2.6 * len(names)), sharex=True)
     axes = np.atleast_1d(axes)
     for ax, name in zip(axes, names, strict=True):
         for label, ser in groups.items():
-            _band(ax, t, ser[name], label=label)
+            _band(ax, t, ser[name], label=label, band=bands)
         ax.set_yscale("log")
         ax.set_ylabel(name)
         ax.grid(alpha=0.3)

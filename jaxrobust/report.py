@@ -432,6 +432,102 @@ def write_worstcase(out, res: dict, scn, spec) -> dict:
     return summary
 
 
+# ---- compare -------------------------------------------------------------------------------
+
+
+def _cell(x, pct=False):
+    if isinstance(x, dict):  # a claim
+        lo, hi = x["ci95"]
+        return f"{x['k']}/{x['n']} [{lo:.0%}, {hi:.0%}]"
+    return f"{x:.0%}" if pct else _fmt(x)
+
+
+COMPARISON_COLUMNS = (  # (row key, markdown header)
+    ("e_p_max_p50", "max ||e_p|| after T_s, median [m]"),
+    ("e_p_max_p95", "p95"), ("e_p_max_max", "max"),
+    ("e_p_rms_p50", "RMS ||e_p|| after T_s, median [m]"),
+    ("e_eps_max_p50", "max ||e_eps|| after T_s, median"),
+    ("z_sup_p50", "sup ||z_q|| after T_s, median"), ("z_sup_max", "max"),
+    ("tau_peak_p50", "peak |tau|, median [N m]"), ("tau_peak_max", "max"),
+    ("torque_cost_p50", "int ||tau||^2 dt, median [N^2 m^2 s]"),
+    ("spec_met", "P(spec) k/N [95 % CI]"),
+    ("inside_theorem1_bound_at_Ts", "inside Theorem 1 bound at T_s"),
+    ("stopped", "stopped"),
+)
+
+
+def render_comparison(rows: list, meta: dict) -> str:
+    """``comparison.md``: the side-by-side table of :func:`jaxrobust.compare.rows`."""
+    cols = [(k, h) for k, h in COMPARISON_COLUMNS if k in rows[0]]
+    lines = [
+        f"# Baseline controllers on the same samples: {meta['robot']}, {meta['task']} task",
+        "",
+        f"{meta['samples']} samples per law, perturbation level {meta['uncertainty']:.0%} "
+        f"about the {meta['plant_set']!r} plant set, seed {meta['seed']}, "
+        f"{meta['duration']:g} s at dt = {meta['dt']:g} s, T_s = {meta['settle_time']:g} s; "
+        f"spec: max ||e_p|| after T_s < {meta['spec_p']:g} m. Identical plants, disturbances "
+        f"and starts for every law: {meta['same_samples']['identical']} (checked bit for bit "
+        f"on {len(meta['same_samples']['fields'])} per-sample fields). Wall time of the "
+        f"{len(rows)} Monte Carlo runs: {meta['wall_s']:.0f} s.",
+        "",
+        "Quantiles cover each law's non-stopped samples; P(spec) and the bound count every "
+        "sample (a stopped one fails), with Clopper-Pearson 95 % intervals. Theorem 1's bound "
+        "is a theorem about (28) (`robust`) only; for the baselines it is a yardstick.",
+        "",
+        "| law | " + " | ".join(h for _, h in cols) + " | wall [s] |",
+        "|---|" + "---|" * (len(cols) + 1),
+    ]
+    for r in rows:
+        lines.append(f"| {r['law']} | " + " | ".join(_cell(r[k]) for k, _ in cols)
+                     + f" | {r['wall_s']:.0f} (compile {r['compile_s']:.0f}) |")
+    lines += ["", "Laws (`jaxrobust/controller.py`): " + "; ".join(
+        f"`{k}`: {v}" for k, v in LAW_TEXT.items() if k in {r['law'] for r in rows}) + ".",
+        "", f"![envelopes]({meta['figure']})", ""]
+    return "\n".join(lines)
+
+
+LAW_TEXT = {
+    "robust": "the paper's (28)",
+    "no_robust": "(28) without its robust term",
+    "pd_gravity": "G^(q) + K_q r_q + J_ex^T [e_p; e_eps]",
+    "computed_torque": "M^(q) (qdd_r + Lambda r_q) + C^(q, qd) qd + G^(q) + F^(qd), "
+                       "Lambda = diag(M^(q))^-1 K_q",
+}
+
+
+def write_comparison(out, spec, results: dict, meta: dict) -> dict:
+    """``comparison.{md,csv,json}`` and ``comparison_envelopes.png`` of a
+    :func:`jaxrobust.compare.run` with perturbation ``spec``, and each law's Monte Carlo
+    report (:func:`write_report`) in ``out/<law>/`` (``meta``: the run's settings for
+    the header; the identical-samples check and the rows are added). Returns the JSON
+    contents."""
+    from jaxrobust import compare, plots
+    out = Path(out)
+    for law, e in results.items():  # each law's own Monte Carlo report, in out/<law>/
+        write_report(out / law, e.scenario, spec, e.data, e.summary, e.per, e.cfg, e.timing,
+                     meta["seed"], worst_traces=False)
+    rows = compare.rows(results)
+    meta = dict(meta, same_samples=compare.same_samples(results),
+                figure="comparison_envelopes.png")
+    flat = [{k: (v["fraction"] if isinstance(v, dict) else v) for k, v in r.items()}
+            for r in rows]
+    io.write_csv(out / "comparison.csv", {k: [r.get(k) for r in flat] for k in flat[0]})
+    groups = {}
+    t = None
+    for law, e in results.items():
+        t, ser = envelope_series(e.scenario, e.data, e.cfg)
+        if len(next(iter(ser.values()))):  # a law all of whose samples stopped has none
+            groups[law] = {k: v for k, v in ser.items() if "e_p" in k or "z_q" in k}
+    if groups:
+        plots.envelopes(t, None, out / meta["figure"], groups=groups, bands=False,
+                        title=f"{meta['robot']}: {meta['samples']} identical samples per law "
+                              "(median solid, max dotted)")
+    doc = {"settings": meta, "rows": rows}
+    io.write_json(out / "comparison.json", doc)
+    io.write_text(out / "comparison.md", render_comparison(rows, meta))
+    return doc
+
+
 # ---- sweeps ------------------------------------------------------------------------------
 
 

@@ -192,7 +192,7 @@ def build(conf: dict, dtype=np.float64) -> Scenario:
     c = conf["controller"]
     ctrl = ctl.ControllerConfig(task=task, criteria=tuple(c["criteria"]),
                                 adaptive_joint_limits=c["adaptive_joint_limits"],
-                                damping=float(c["damping"]), robust=c["robust"])
+                                damping=float(c["damping"]), law=c["law"])
     rcfg = rollout_config(conf)
     d = conf["disturbance"]
     dist = dist_mod.sinusoidal(d["amplitude"], d["freq"], d["phase"], d["bias"], dtype=dtype)

@@ -27,6 +27,7 @@ def test_gain_fields_are_one_list():
 def test_schema_names_are_the_library_tables():
     assert config.TASKS == tuple(controller.TASKS)
     assert config.CRITERIA == tuple(subtasks.CRITERIA)
+    assert config.LAWS == controller.LAWS
     assert np.degrees(Q_READY).tolist() == list(config.PANDA_READY_DEG)
 
 
