@@ -81,7 +81,7 @@ def test_the_laws_share_the_reference_and_errors(laws_at_states):
     ref = out["robust"]
     for law, c in out.items():
         for f in ("e_p", "e_phi", "r_q", "qd_r", "qdd_r", "W_hat", "rho_q", "J"):
-            assert_close(getattr(c, f), getattr(ref, f), "exact", err_msg=f"{law}.{f}")
+            assert_close(getattr(c, f), getattr(ref, f), "identity", err_msg=f"{law}.{f}")
 
 
 def test_no_robust_is_the_law_minus_its_robust_term(laws_at_states):
@@ -89,7 +89,7 @@ def test_no_robust_is_the_law_minus_its_robust_term(laws_at_states):
     c, c0 = out["robust"], out["no_robust"]
     rn = jnp.linalg.norm(c.r_q, axis=1)
     robust = c.r_q * (c.rho_q**2 / (rn * c.rho_q + gains.eps))[:, None]
-    assert_close(c0.tau, c.tau - robust, "exact")
+    assert_close(c0.tau, c.tau - robust, "identity")  # two programs: round-off apart
     assert float(jnp.max(jnp.abs(robust))) > 1e-3  # the term is there to remove
     for i in range(N_STATES):
         M, C, G, F = _arrays(model, q[i], qd[i])
