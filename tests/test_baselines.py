@@ -9,6 +9,7 @@ plant's ``d r_q/dt = -Lambda r_q`` exactly. A tiny comparison (4 samples, 0.05 s
 laws) writes its files on identical samples.
 """
 
+import dataclasses
 import json
 
 import jax
@@ -16,49 +17,25 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from conftest import assert_close, fast_jit
+from test_controller import _case, _states
 
-from jaxrobust import cli, dynamics, kinematics, robots
+from jaxrobust import cli, dynamics
 from jaxrobust import controller as ctl
-from jaxrobust import quaternion as quat
-from jaxrobust import trajectory as trajectory_mod
 
 N_STATES = 3
 
 
-def _case(name):
-    if name == "puma_pose":
-        model, traj, cfg = robots.puma560(), trajectory_mod.paper(), ctl.ControllerConfig()
-        gains = ctl.paper_gains(6)
-    else:
-        model = robots.panda()
-        p0, R0 = kinematics.forward(model, jnp.asarray(robots.PANDA_Q_READY))
-        base = trajectory_mod.paper()
-        traj = trajectory_mod.RampedSinusoid(
-            center=p0, amplitude=jnp.asarray([0.1, 0.1, 0.05]), freq=base.freq,
-            ramp_rate=base.ramp_rate, w_cos=base.w_cos, w_sin=base.w_sin,
-            phi_d0=quat.from_matrix(R0))
-        cfg = ctl.ControllerConfig(task="position", criteria=("manipulability",))
-        gains = ctl.paper_gains(7, k=2.0, weights=(1.0,))
-    gains = ctl.Gains(**{**gains.__dict__, "rho": jnp.asarray([8.0, 0.5, 0.1])})
-    return model, traj, cfg, gains
-
-
-@pytest.fixture(scope="module", params=["puma_pose", "panda_position"])
+@pytest.fixture(scope="module", params=["puma_position", "panda"])
 def laws_at_states(request):
-    """Every law at ``N_STATES`` random states (one compile per law), and the states."""
+    """Every law at ``N_STATES`` random states (one compile per law), and the states:
+    the cases and states of ``test_controller`` (PUMA position task and Panda pose task,
+    self-motion criteria on, ``rho_q`` state-dependent)."""
     model, traj, cfg, gains = _case(request.param)
-    rng = np.random.default_rng(7)
-    lo, hi = np.asarray(model.q_min), np.asarray(model.q_max)
-    n = model.dof
-    q = jnp.asarray(rng.uniform(lo + 0.2 * (hi - lo), hi - 0.2 * (hi - lo), (N_STATES, n)))
-    qd = jnp.asarray(rng.uniform(-1, 1, (N_STATES, n)))
-    phi = rng.normal(size=(N_STATES, 4))
-    phi = jnp.asarray(phi / np.linalg.norm(phi, axis=1, keepdims=True))
-    t = jnp.asarray(rng.uniform(0.0, 10.0, N_STATES))
+    q, qd, phi, t, _ = _states(model, cfg, np.random.default_rng(7), N_STATES)
     e_ref = jnp.asarray([[1.0, 0, 0, 0]] * N_STATES)
     out = {}
     for law in ctl.LAWS:
-        c = ctl.ControllerConfig(task=cfg.task, criteria=cfg.criteria, law=law)
+        c = dataclasses.replace(cfg, law=law)
         f = fast_jit(jax.vmap(lambda t_, q_, qd_, p_, e_, c=c: ctl.control(
             model, gains, c, traj, t_, q_, qd_, p_, e_)))
         out[law] = f(t, q, qd, phi, e_ref)
