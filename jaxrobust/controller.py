@@ -177,8 +177,9 @@ class Control(NamedTuple):
 
 
 class Law(NamedTuple):
-    """One evaluation of (28) at scalar level (the closed loop's form, see
-    :mod:`jaxrobust._linalg`): vectors are lists of scalars, ``cols`` the task
+    """One evaluation of the law (``ControllerConfig.law``: (28) or a baseline) at scalar
+    level (the closed loop's form, see :mod:`jaxrobust._linalg`): vectors are lists of
+    scalars, ``cols`` the task
     Jacobian's ``n`` columns (``m``-tuples), ``factor`` the Cholesky factor of
     ``J J^T + lambda^2 I``, ``chain`` the model's frames at ``q``."""
 
@@ -259,7 +260,8 @@ def _reference_velocity(cfg: ControllerConfig, cols, v, g):
 
 def law(model: Robot, prep: Prepared, gains: Gains, cfg: ControllerConfig, traj, t, q, qd,
         phi_d, e_ref, obstacles=None) -> Law:
-    """The law (28) at one instant, at scalar level: ``q, qd`` ``n`` scalars, ``phi_d`` and
+    """The law (28) (or the baseline ``cfg.law``, module docstring: only ``tau`` differs)
+    at one instant, at scalar level: ``q, qd`` ``n`` scalars, ``phi_d`` and
     ``e_ref`` 4 scalars; ``model`` is the nominal robot the controller believes, ``prep``
     its :func:`prepare`.
 
