@@ -130,3 +130,13 @@ def test_compare_refuses_bad_laws(laws, word, capsys, tmp_path, monkeypatch):
     assert cli.main(["compare", "--laws", laws, "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err
     assert "Traceback" not in err and err.startswith("error: laws = ") and word in err, err
+
+
+def test_scenario_law_key():
+    from jaxrobust import config
+    assert config.resolve({"controller": {"law": "pd_gravity"}})["controller"]["law"] == \
+        "pd_gravity"
+    with pytest.raises(config.ConfigError, match="controller.law = 'pid' is not allowed"):
+        config.resolve({"controller": {"law": "pid"}})
+    with pytest.raises(config.ConfigError, match="robust = false is law = \"no_robust\""):
+        config.resolve({"controller": {"robust": False}})
