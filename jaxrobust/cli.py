@@ -500,7 +500,8 @@ def cmd_compare(args) -> int:
     meta = {"robot": scn.model.name, "task": scn.controller.task, "samples": args.samples,
             "uncertainty": args.uncertainty, "plant_set": spec.plant_set, "seed": args.seed,
             "duration": r.duration, "dt": r.dt, "settle_time": r.settle_time,
-            "spec_p": args.spec_p, "laws": list(laws), "wall_s": time.perf_counter() - t0}
+            "spec_p": args.spec_p, "laws": list(laws),
+            "wall_s": sum(e.wall_s for e in res.values())}
     doc = report.write_comparison(out, spec, res, meta)
     for row in doc["rows"]:
         sp = row["spec_met"]
@@ -510,7 +511,7 @@ def cmd_compare(args) -> int:
               f"stopped {row['stopped']}, wall {row['wall_s']:.0f} s")
     print(f"identical samples across laws: {doc['settings']['same_samples']['identical']}; "
           f"wrote {out / 'comparison.md'}, comparison.csv, comparison.json, "
-          f"comparison_envelopes.png ({doc['settings']['wall_s']:.0f} s)")
+          f"comparison_envelopes.png ({time.perf_counter() - t0:.0f} s)")
     return 0
 
 

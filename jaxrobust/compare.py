@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxrobust import montecarlo, perturb, stats, uub
+from jaxrobust import io, montecarlo, perturb, stats, uub
 from jaxrobust import rollout as ro
 from jaxrobust import scenario as S
 from jaxrobust.config import ConfigError
@@ -75,8 +75,19 @@ def run(scn: S.Scenario, spec: perturb.Spec, laws, n_samples: int, seed: int, ou
         data, timing, cfg = montecarlo.run(s, spec, n_samples, seed, out / law, chunk=chunk,
                                            resume=resume, progress=progress)
         summary, per = uub.analyse(s, data, cfg, spec_p=spec_p)
-        results[law] = Entry(s, data, summary, per, cfg, timing, time.perf_counter() - t0)
+        wall = time.perf_counter() - t0
+        # A resumed comparison reports the timing of the calls that computed the samples.
+        path = out / law / TIMING_FILE
+        if timing["samples_run"]:
+            io.write_json(path, dict(timing, wall_s=wall))
+        elif path.is_file():
+            timing = dict(io.read_json(path), reused_from=TIMING_FILE)
+            wall = timing["wall_s"]
+        results[law] = Entry(s, data, summary, per, cfg, timing, wall)
     return results
+
+
+TIMING_FILE = "timing.json"  # in out/<law>/: the timing of the call that ran its samples
 
 
 # What a sample is: its draws (v_*), the true plant, and its index.

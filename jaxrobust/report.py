@@ -474,7 +474,7 @@ def render_comparison(rows: list, meta: dict) -> str:
         "sample (a stopped one fails), with Clopper-Pearson 95 % intervals. Theorem 1's bound "
         "is a theorem about (28) (`robust`) only; for the baselines it is a yardstick.",
         "",
-        "| law | " + " | ".join(h for _, h in cols) + " | wall [s] |",
+        "| law | " + " | ".join(h.replace("|", "\\|") for _, h in cols) + " | wall [s] |",
         "|---|" + "---|" * (len(cols) + 1),
     ]
     for r in rows:
@@ -517,7 +517,9 @@ def write_comparison(out, spec, results: dict, meta: dict) -> dict:
     for law, e in results.items():
         t, ser = envelope_series(e.scenario, e.data, e.cfg)
         if len(next(iter(ser.values()))):  # a law all of whose samples stopped has none
-            groups[law] = {k: v for k, v in ser.items() if "e_p" in k or "z_q" in k}
+            # From the first trace point after t = 0 (the start's error is ~0 on a log axis).
+            groups[law] = {k: v[:, t > 0] for k, v in ser.items() if "e_p" in k or "z_q" in k}
+    t = None if t is None else t[t > 0]
     if groups:
         plots.envelopes(t, None, out / meta["figure"], groups=groups, bands=False,
                         title=f"{meta['robot']}: {meta['samples']} identical samples per law "
