@@ -482,9 +482,12 @@ def cmd_worstcase(args) -> int:
 def cmd_compare(args) -> int:
     import time
 
-    from jaxrobust import compare, report
+    from jaxrobust import compare, config, report
     check_args(args)
-    laws = compare.check_laws(args.laws)
+    try:
+        laws = compare.check_laws(args.laws)
+    except config.ConfigError as e:
+        raise config.ConfigError("--" + str(e)) from None
     conf = _resolve(args)
     _mc_memory(args, conf, args.samples, args.chunk)
     scn = _build(args, conf)

@@ -129,7 +129,7 @@ def test_compare_refuses_bad_laws(laws, word, capsys, tmp_path, monkeypatch):
     monkeypatch.setattr(cli, "_build", trap)
     assert cli.main(["compare", "--laws", laws, "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err
-    assert "Traceback" not in err and err.startswith("error: laws = ") and word in err, err
+    assert "Traceback" not in err and err.startswith("error: --laws = ") and word in err, err
 
 
 def test_scenario_law_key():

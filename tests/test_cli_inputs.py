@@ -28,7 +28,7 @@ def _refused(capsys, argv, *words):
 
 
 @pytest.mark.parametrize("command", ["simulate", "selfmotion", "montecarlo", "merge", "tune",
-                                     "worstcase"])
+                                     "worstcase", "compare"])
 def test_out_naming_an_existing_file_exits_2(command, capsys, tmp_path, no_build):
     f = tmp_path / "results.txt"
     f.write_text("keep me")
@@ -38,7 +38,7 @@ def test_out_naming_an_existing_file_exits_2(command, capsys, tmp_path, no_build
 
 
 @pytest.mark.parametrize("command", ["simulate", "selfmotion", "montecarlo", "tune",
-                                     "worstcase"])
+                                     "worstcase", "compare"])
 def test_duration_past_the_memory_is_refused_with_the_figure(command, capsys, tmp_path,
                                                              no_build):
     err = _refused(capsys, [command, "--duration", "1e9", "--out", str(tmp_path / "o")],
