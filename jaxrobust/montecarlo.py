@@ -159,8 +159,9 @@ def _manifest(scn, spec, n_samples, seed, chunk, cfg) -> dict:
         "spec": spec.describe(),
         "rollout": {k: getattr(cfg, k) for k in ("dt", "duration", "settle_time", "trace_every",
                                                   "control", "saturate", "sigma_min")},
-        "controller": {"task": scn.controller.task, "criteria": list(scn.controller.criteria),
-                       "law": scn.controller.law},
+        # The law only where it is a baseline: runs made before there were baselines resume.
+        "controller": {"task": scn.controller.task, "criteria": list(scn.controller.criteria)}
+        | ({} if scn.controller.robust else {"law": scn.controller.law}),
         "scenario_hash": hashlib.sha256(
             json.dumps(_plain(scn.config), sort_keys=True, default=str).encode()).hexdigest()[:16],
     }
