@@ -16,8 +16,8 @@ change. Imports are lazy (``import jaxrobust`` does not start JAX):
   ``kinematics``, ``dynamics``, ``trajectory``, ``subtasks``, ``controller``,
   ``disturbance``, ``rollout``; ``config`` (schema and the paper's defaults, no
   JAX), ``scenario``, ``perturb``, ``stiffness``, ``simulate``, ``montecarlo``,
-  ``uub``, ``stats``, ``tune``, ``worstcase``, ``dgsm``, ``sweep``; ``io``, ``report``,
-  ``plots``, ``cli``.
+  ``uub``, ``stats``, ``tune``, ``worstcase``, ``dgsm``, ``compare``, ``sweep``; ``io``,
+  ``report``, ``plots``, ``cli``.
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ __version__ = "0.1.0"
 _MODULES = ("quaternion", "robots", "kinematics", "dynamics", "trajectory", "subtasks",
             "controller", "disturbance", "rollout", "config", "scenario", "perturb",
             "stiffness", "simulate", "montecarlo", "uub", "stats", "tune", "worstcase", "dgsm",
-            "sweep", "io", "report", "plots", "cli", "interop")
+            "compare", "sweep", "io", "report", "plots", "cli", "interop")
 _NAMES = {
     "ConfigError": ("config", "ConfigError"),
     "Scenario": ("scenario", "Scenario"),
