@@ -164,6 +164,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--gradient", choices=("reverse", "forward"), default="reverse",
                    help="reverse mode with jax.checkpoint (default) or forward-mode "
                         "sensitivities (constant memory; slower here, see benchmarks/RESULTS.md)")
+    s.add_argument("--control-rate", type=float,
+                   help="a sampled servo's rate, Hz: the tuned gains must keep its "
+                        "zero-order-hold loop stable (period x the robust term's rate < 1.8; "
+                        "the gains (51) ask for ~4 kHz). Default: no such constraint")
     s.add_argument("--no-grad-diagnostic", action="store_true",
                    help="skip the gradient-norm-vs-horizon diagnostic (one more compile)")
     s.add_argument("--no-progress", action="store_true")
@@ -185,6 +189,7 @@ CHECKS = {
     "spec_p": (lambda v: v > 0, "> 0 m"),
     "wait_timeout": (lambda v: v > 0, "> 0 s"),
     "lr": (lambda v: v > 0, "a number > 0"),
+    "control_rate": (lambda v: v > 0, "> 0 Hz"),
     "gradient_sensitivity": (lambda v: v == 0 or v >= 2, "0 (off) or an integer >= 2"),
 }
 
@@ -582,15 +587,17 @@ def cmd_tune(args) -> int:
     print(f"tuning {scn.model.name} gains: {args.iterations} iterations, batch {args.batch}, "
           f"uncertainty {args.uncertainty:.0%} -> {out}", flush=True)
     t0 = time.perf_counter()
+    obj = tune.Objective(control_rate=args.control_rate)
     res = tune.tune(scn, spec, iterations=args.iterations, batch=args.batch, seed=args.seed,
-                    lr=args.lr, gradient=args.gradient, progress=not args.no_progress)
+                    lr=args.lr, gradient=args.gradient, obj=obj,
+                    progress=not args.no_progress)
     wall = time.perf_counter() - t0
     print(f"gradient-free baseline: random search at the same {res.history['rollouts']} "
           "rollouts ...", flush=True)
     rs_gains, _ = tune.random_search(scn, spec, res.history["rollouts"], batch=args.batch,
-                                     seed=args.seed)
+                                     seed=args.seed, obj=obj)
     test_seed = args.seed + 2
-    ev = {k: tune.evaluate(scn, spec, g, test_seed, test_size)
+    ev = {k: tune.evaluate(scn, spec, g, test_seed, test_size, obj=obj)
           for k, g in (("before", scn.gains), ("after", res.gains), ("random_search", rs_gains))}
     print(f"held-out test batch through the Monte Carlo engine, before and after "
           f"({test_size} samples each) ...", flush=True)
@@ -643,14 +650,13 @@ def start_jax(float64: bool = True):
     unless ``float64=False``, and JAX's persistent compilation cache in
     :func:`jaxrobust.xla_setup.compile_cache_dir` (unless the user set one or turned it
     off), so that a rerun of a study loads its programs instead of compiling them."""
-    from jaxrobust.xla_setup import CACHE_MAX_BYTES, compile_cache_dir, configure_host
+    from jaxrobust.xla_setup import compile_cache_dir, configure_host
     configure_host()
     import jax
     jax.config.update("jax_enable_x64", float64)
     cache = compile_cache_dir()
     if cache and jax.config.jax_compilation_cache_dir is None:
         jax.config.update("jax_compilation_cache_dir", cache)
-        jax.config.update("jax_compilation_cache_max_size", CACHE_MAX_BYTES)
     return jax
 
 

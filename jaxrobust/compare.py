@@ -91,18 +91,36 @@ TIMING_FILE = "timing.json"  # in out/<law>/: the timing of the call that ran it
 
 
 # What a sample is: its draws (v_*), the true plant, and its index.
-SAMPLE_FIELDS = ("index", "plant_mass", "plant_inertia", "payload")
+SAMPLE_FIELDS = ("index",)  # with the draws v_*: bit for bit
+PLANT_FIELDS = ("plant_mass", "plant_inertia", "payload")  # built from the draws
+PLANT_RTOL = 1e-13
 
 
 def same_samples(results: dict[str, Entry]) -> dict:
     """Whether every law ran the identical samples: ``{"identical", "fields",
-    "differ"}``, comparing the draws ``v_*`` and :data:`SAMPLE_FIELDS` bit for bit."""
+    "differ", "plant_max_rel_diff"}``. The draws ``v_*`` and :data:`SAMPLE_FIELDS` must
+    agree bit for bit; the plants built from them (:data:`PLANT_FIELDS`) to
+    :data:`PLANT_RTOL`: each law's batch program computes them itself, and XLA may round
+    the same expression differently in two programs (seen: 1 ulp of the rotated inertia
+    tensors at ``-O0``)."""
     entries = list(results.values())
     first = entries[0].data
-    fields = sorted(k for k in first if k.startswith("v_")) + list(SAMPLE_FIELDS)
-    differ = sorted({k for e in entries[1:] for k in fields
-                     if k not in e.data or not np.array_equal(e.data[k], first[k])})
-    return {"identical": not differ, "fields": fields, "differ": differ}
+    exact = sorted(k for k in first if k.startswith("v_")) + list(SAMPLE_FIELDS)
+    differ, rel = set(), 0.0
+    for e in entries[1:]:
+        differ |= {k for k in exact if k not in e.data or not np.array_equal(e.data[k],
+                                                                              first[k])}
+        for k in PLANT_FIELDS:
+            if k not in e.data or np.shape(e.data[k]) != np.shape(first[k]):
+                differ.add(k)
+                continue
+            a, b = np.asarray(e.data[k], float), np.asarray(first[k], float)
+            d = float(np.max(np.abs(a - b) / np.maximum(np.abs(b), 1e-300), initial=0.0))
+            rel = max(rel, d)
+            if not d <= PLANT_RTOL:
+                differ.add(k)
+    return {"identical": not differ, "fields": exact + list(PLANT_FIELDS),
+            "differ": sorted(differ), "plant_max_rel_diff": rel}
 
 
 def _claim(c: dict) -> dict:

@@ -535,8 +535,9 @@ def render_comparison(rows: list, meta: dict) -> str:
         f"about the {meta['plant_set']!r} plant set, seed {meta['seed']}, "
         f"{meta['duration']:g} s at dt = {meta['dt']:g} s, T_s = {meta['settle_time']:g} s; "
         f"spec: max ||e_p|| after T_s < {meta['spec_p']:g} m. Identical plants, disturbances "
-        f"and starts for every law: {meta['same_samples']['identical']} (checked bit for bit "
-        f"on {len(meta['same_samples']['fields'])} per-sample fields). Wall time of the "
+        f"and starts for every law: {meta['same_samples']['identical']} (checked on "
+        f"{len(meta['same_samples']['fields'])} per-sample fields: the draws bit for bit, "
+        f"the plants built from them to 1e-13). Wall time of the "
         f"{len(rows)} Monte Carlo runs: {meta['wall_s']:.0f} s.",
         "",
         "Quantiles cover each law's non-stopped samples; P(spec) and the bound count every "

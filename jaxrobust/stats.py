@@ -129,12 +129,13 @@ def spearman_test(x, y, permutations: int = 2000, seed: int = 0) -> dict:
             rng = np.random.default_rng(seed)
             exceed = np.zeros((r, k))
             rxT = np.ascontiguousarray(rx.T)
-            for start in range(0, permutations, 2000):  # blocks: bounded memory
-                m = min(2000, permutations - start)
-                # Shuffling the sample order draws the same permutations as shuffling any
-                # response's values (the swaps do not depend on the data): one draw serves
-                # every response.
-                order = rng.permuted(np.broadcast_to(np.arange(n), (m, n)), axis=1)
+            # The sample order in the narrowest integer type: shuffling it draws the same
+            # permutations as shuffling any response's values (the swaps do not depend on
+            # the data), so one draw serves every response; blocks of 256 stay in cache.
+            index = np.arange(n, dtype=np.min_scalar_type(max(n - 1, 0)))
+            for start in range(0, permutations, 256):
+                m = min(256, permutations - start)
+                order = rng.permuted(np.broadcast_to(index, (m, n)), axis=1)
                 for i in range(r):
                     rho_p = (ry[i][order] @ rxT) / denom[i]  # (m, k)
                     exceed[i] += np.sum(np.abs(rho_p) >= np.abs(rho[i]) * (1 - 1e-12), axis=0)

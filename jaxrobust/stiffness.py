@@ -5,7 +5,9 @@ Near ``r_q = 0`` the robust term acts as a gain ``rho0^2 / eps``; with the feedb
 ``lambda = (rho0^2 / eps + max K_q) / lambda_min(M)`` (1/s). Classical RK4 is stable
 for ``dt * lambda < 2.785``: past it the discretised loop chatters and the simulated
 bound is set by ``dt``, not by ``eps``. ``simulate`` reports it; the tuner penalises
-it (:func:`robust_rate` is traceable).
+it (:func:`robust_rate` is traceable). A sampled servo that holds the torque over its
+period ``T`` needs ``T * lambda < 2`` (:data:`ZOH_STABILITY_LIMIT`); the tuner can take a
+control rate ``1 / T`` as that constraint (``Objective.control_rate``).
 """
 
 from __future__ import annotations
@@ -16,6 +18,9 @@ import numpy as np
 from jaxrobust import dynamics
 
 RK4_STABILITY_LIMIT = 2.785  # classical RK4 on the negative real axis: dt * lambda < 2.785
+# A gain held over one control period T (zero-order hold): r_(k+1) = (1 - T lambda) r_k,
+# stable for T * lambda < 2.
+ZOH_STABILITY_LIMIT = 2.0
 
 
 def min_inertia(scn) -> float:

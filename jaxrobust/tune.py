@@ -17,15 +17,19 @@ The paper tuned (51) by hand. :func:`tune` makes that a repeatable optimisation:
             [+ w_ub (sup_{t >= T_s} ||z_q||)^2]
       loss = (1 - c) mean_i J_i + c CVaR_alpha(J_i)
              + w_stiff max(0, dt lambda / s_lim - 1)^2
+             [+ w_stiff max(0, lambda / (f_c s_zoh) - 1)^2]
 
   where ``lambda = (rho0^2 / eps + max K_q) / lambda_min(M)`` is the loop's fastest
   rate (:func:`jaxrobust.stiffness.robust_rate`): without that term the tuner (gradient
   and random search alike) raised ``rho^2 / eps`` until ``dt lambda`` was 6-40, past
   RK4's stability limit 2.785, where the simulated loop chatters and its low cost is
-  an artefact of ``dt``. Defaults: ``s_p = 1 mm``, ``s_o = 1e-3``, ``tau_s = 10 N m``,
-  ``w_tau = 1e-3``, ``w_lim = 10``,
-  ``w_ub = 0``, ``c = 0`` (mean), ``alpha = 0.9``, ``w_stiff = 100``, ``s_lim = 2.6`` by
-  default (:class:`Objective`).
+  an artefact of ``dt``. With a control rate ``f_c`` (``Objective.control_rate``, Hz;
+  ``jaxrobust tune --control-rate``) the same rate is also held below ``s_zoh f_c``,
+  ``s_zoh = 1.8`` under the zero-order-hold limit 2 of a servo that holds the torque over
+  its period (:mod:`jaxrobust.stiffness`): the gains (51) ask for ~4 kHz. Defaults:
+  ``s_p = 1 mm``, ``s_o = 1e-3``, ``tau_s = 10 N m``, ``w_tau = 1e-3``, ``w_lim = 10``,
+  ``w_ub = 0``, ``c = 0`` (mean), ``alpha = 0.9``, ``w_stiff = 100``, ``s_lim = 2.6``, no
+  control rate (:class:`Objective`).
 * Gradients: reverse mode through the ``lax.scan`` rollout with the RK4 step under
   ``jax.checkpoint`` (``RolloutConfig(checkpoint=True)``) so memory stays bounded,
   ``optax.adam`` with a cosine-decay schedule and global-norm clipping; the
@@ -74,6 +78,8 @@ class Objective:
     w_ub: float = 0.0
     w_stiff: float = 100.0
     stiff_limit: float = 2.6
+    control_rate: float | None = None  # Hz: a sampled servo's rate, a constraint if given
+    zoh_limit: float = 1.8
     cvar_weight: float = 0.0
     cvar_alpha: float = 0.9
 
@@ -159,9 +165,14 @@ def make_batch(scn: Scenario, spec: perturb.Spec, seed: int, size: int) -> Batch
 
 
 def stiffness_penalty(gains: ctl.Gains, lam_min, dt, obj: Objective):
-    """``w_stiff max(0, dt lambda / s_lim - 1)^2`` (see the module docstring)."""
-    stiff = dt * robust_rate(gains, lam_min)
-    return obj.w_stiff * jnp.maximum(stiff / obj.stiff_limit - 1.0, 0.0) ** 2
+    """``w_stiff max(0, dt lambda / s_lim - 1)^2``, plus ``w_stiff max(0, lambda / (f_c
+    s_zoh) - 1)^2`` for a control rate ``f_c`` (see the module docstring)."""
+    rate = robust_rate(gains, lam_min)
+    pen = obj.w_stiff * jnp.maximum(dt * rate / obj.stiff_limit - 1.0, 0.0) ** 2
+    if obj.control_rate is not None:
+        pen = pen + obj.w_stiff * jnp.maximum(
+            rate / (obj.control_rate * obj.zoh_limit) - 1.0, 0.0) ** 2
+    return pen
 
 
 def loss_function(scn: Scenario, base: ctl.Gains, mask: Params, obj: Objective,
@@ -505,7 +516,11 @@ def evaluate(scn: Scenario, spec: perturb.Spec, gains: ctl.Gains, seed: int, siz
                                     compiler_options=compiler_options)(
         from_gains(gains), base, mask, b)
     stopped = (np.asarray(status) & cfg.stop_mask) != 0
-    return {
+    rate = float(robust_rate(gains, min_inertia(scn)))
+    servo = {} if obj.control_rate is None else {
+        "control_rate_Hz": float(obj.control_rate),
+        "control_period_times_rate": rate / float(obj.control_rate)}
+    return servo | {
         "loss": float(value), "cost_mean": float(np.mean(np.asarray(J))),
         "tracking_cost_mean": float(np.mean(np.asarray(m.tracking_cost))),
         "e_p_rms_mean_m": float(np.mean(np.asarray(m.e_p_rms))),
@@ -513,5 +528,5 @@ def evaluate(scn: Scenario, spec: perturb.Spec, gains: ctl.Gains, seed: int, siz
         "tau_peak_max_Nm": float(np.max(np.asarray(m.tau_peak))),
         "z_sup_max": float(np.max(np.asarray(m.z_sup))),
         "stopped": int(stopped.sum()), "samples": size,
-        "dt_times_rate": float(cfg.dt * robust_rate(gains, min_inertia(scn))),
+        "dt_times_rate": float(cfg.dt * rate),
     }

@@ -47,7 +47,6 @@ def configure_host(devices: int | None = None, environ=None) -> str:
 
 
 CACHE_ENV = "JAXROBUST_COMPILE_CACHE"
-CACHE_MAX_BYTES = 2 * 2**30
 
 
 def compile_cache_dir(environ=None) -> str | None:
@@ -59,7 +58,9 @@ def compile_cache_dir(environ=None) -> str | None:
     (the Monte Carlo program: ~30 s here). ``$JAXROBUST_COMPILE_CACHE`` names the folder;
     ``off`` (or ``0``, ``false``, empty) turns the cache off; unset: the folder
     ``jaxrobust/xla`` under ``$XDG_CACHE_HOME`` (default ``~/.cache``). A user's own
-    ``JAX_COMPILATION_CACHE_DIR`` takes precedence (JAX reads it itself): None here."""
+    ``JAX_COMPILATION_CACHE_DIR`` takes precedence (JAX reads it itself): None here.
+    The folder is not size-limited (JAX's limit needs the ``filelock`` package): a program
+    takes a few MB; delete the folder to clear it."""
     env = os.environ if environ is None else environ
     if env.get("JAX_COMPILATION_CACHE_DIR"):
         return None

@@ -84,3 +84,9 @@ def test_gradient_sensitivity_flag_is_checked_at_the_boundary(capsys, tmp_path, 
     _refused(capsys, ["montecarlo", "--samples", "8", "--gradient-sensitivity", "9", "--out",
                       out], "--gradient-sensitivity = 9", "at most --samples = 8")
     assert not (tmp_path / "o").exists()
+
+
+def test_control_rate_is_checked_at_the_boundary(capsys, tmp_path, no_build):
+    for bad in ("0", "-1000", "nan"):
+        _refused(capsys, ["tune", "--control-rate", bad, "--out", str(tmp_path / "t")],
+                 f"--control-rate = {float(bad)}", "> 0 Hz")

@@ -147,6 +147,20 @@ def test_stiffness_penalty_zero_inside_rk4_region_and_pushes_rho_down():
     g = jax.grad(lambda r: tune.stiffness_penalty(dc_replace(stiff, rho=r), lam,
                                                   scn.rollout.dt, obj))(stiff.rho)
     assert float(g[0]) > 0  # descent lowers rho0
+    # A control rate: the paper's gains (rate ~1e4 1/s) are inside a 10 kHz servo's
+    # zero-order-hold region (period x rate < 1.8) and outside a 1 kHz one's.
+    assert rate / 1e4 < 1.8 < rate / 1e3
+    for f_c, inside in ((1e4, True), (1e3, False)):
+        servo = dc_replace(obj, control_rate=f_c)
+        pen = float(tune.stiffness_penalty(scn.gains, lam, scn.rollout.dt, servo))
+        assert (pen == 0.0) == inside, (f_c, pen)
+        want = 0.0 if inside else obj.w_stiff * (rate / (f_c * obj.zoh_limit) - 1) ** 2
+        assert pen == pytest.approx(want, rel=1e-12)
+    g = jax.grad(lambda e: tune.stiffness_penalty(dc_replace(scn.gains, eps=e), lam,
+                                                  scn.rollout.dt,
+                                                  dc_replace(obj, control_rate=1e3)))(
+        scn.gains.eps)
+    assert float(g) < 0  # descent raises eps (the robust gain rho^2 / eps falls)
 
 
 def test_random_search_baseline_and_evaluate_run(setup):
