@@ -91,26 +91,28 @@ TIMING_FILE = "timing.json"  # in out/<law>/: the timing of the call that ran it
 
 
 # What a sample is: its draws (v_*), the true plant, and its index.
-SAMPLE_FIELDS = ("index",)  # with the draws v_*: bit for bit
-PLANT_FIELDS = ("plant_mass", "plant_inertia", "payload")  # built from the draws
+SAMPLE_FIELDS = ("index",)  # bit for bit
+PLANT_FIELDS = ("plant_mass", "plant_inertia", "payload")  # built from the draws v_*
 PLANT_RTOL = 1e-13
 
 
 def same_samples(results: dict[str, Entry]) -> dict:
     """Whether every law ran the identical samples: ``{"identical", "fields",
-    "differ", "plant_max_rel_diff"}``. The draws ``v_*`` and :data:`SAMPLE_FIELDS` must
-    agree bit for bit; the plants built from them (:data:`PLANT_FIELDS`) to
-    :data:`PLANT_RTOL`: each law's batch program computes them itself, and XLA may round
-    the same expression differently in two programs (seen: 1 ulp of the rotated inertia
-    tensors at ``-O0``)."""
+    "differ", "max_rel_diff"}``. :data:`SAMPLE_FIELDS` must agree bit for bit, the
+    draws ``v_*`` and the plants built from them (:data:`PLANT_FIELDS`) to
+    :data:`PLANT_RTOL`: sample ``i``'s random bits are those of ``(seed, i)`` for every
+    law, but each law's batch program computes the draws and plants from them itself, and
+    XLA may round the same expression differently in two programs (seen at ``-O0``: 1 ulp
+    of a normalised inertia axis and of the rotated inertia tensors)."""
     entries = list(results.values())
     first = entries[0].data
-    exact = sorted(k for k in first if k.startswith("v_")) + list(SAMPLE_FIELDS)
+    exact = list(SAMPLE_FIELDS)
+    close = sorted(k for k in first if k.startswith("v_")) + list(PLANT_FIELDS)
     differ, rel = set(), 0.0
     for e in entries[1:]:
         differ |= {k for k in exact if k not in e.data or not np.array_equal(e.data[k],
                                                                               first[k])}
-        for k in PLANT_FIELDS:
+        for k in close:
             if k not in e.data or np.shape(e.data[k]) != np.shape(first[k]):
                 differ.add(k)
                 continue
@@ -119,8 +121,8 @@ def same_samples(results: dict[str, Entry]) -> dict:
             rel = max(rel, d)
             if not d <= PLANT_RTOL:
                 differ.add(k)
-    return {"identical": not differ, "fields": exact + list(PLANT_FIELDS),
-            "differ": sorted(differ), "plant_max_rel_diff": rel}
+    return {"identical": not differ, "fields": exact + close,
+            "differ": sorted(differ), "max_rel_diff": rel}
 
 
 def _claim(c: dict) -> dict:

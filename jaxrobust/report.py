@@ -536,8 +536,8 @@ def render_comparison(rows: list, meta: dict) -> str:
         f"{meta['duration']:g} s at dt = {meta['dt']:g} s, T_s = {meta['settle_time']:g} s; "
         f"spec: max ||e_p|| after T_s < {meta['spec_p']:g} m. Identical plants, disturbances "
         f"and starts for every law: {meta['same_samples']['identical']} (checked on "
-        f"{len(meta['same_samples']['fields'])} per-sample fields: the draws bit for bit, "
-        f"the plants built from them to 1e-13). Wall time of the "
+        f"{len(meta['same_samples']['fields'])} per-sample fields: the indices bit for bit, "
+        f"the draws and the plants built from them to 1e-13). Wall time of the "
         f"{len(rows)} Monte Carlo runs: {meta['wall_s']:.0f} s.",
         "",
         "Quantiles cover each law's non-stopped samples; P(spec) and the bound count every "

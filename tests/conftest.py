@@ -20,8 +20,10 @@ os.environ["XLA_FLAGS"] = " ".join(
 # Compiled XLA programs are cached on disk for the session (a fresh folder, never the
 # user's): the Monte Carlo and CLI tests compile the same closed loop in several places,
 # and subprocesses, which read the same variables, share it.
-os.environ["JAX_COMPILATION_CACHE_DIR"] = __import__("tempfile").mkdtemp(
+# An xdist worker inherits the folder that the controlling process made.
+_cache = os.environ.get("JAXROBUST_TEST_XLA_CACHE") or __import__("tempfile").mkdtemp(
     prefix="jaxrobust-xla-cache-")
+os.environ["JAXROBUST_TEST_XLA_CACHE"] = os.environ["JAX_COMPILATION_CACHE_DIR"] = _cache
 os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "1"
 
 import jax  # noqa: E402
@@ -55,3 +57,26 @@ def assert_close(actual, desired, tol="identity", err_msg=""):
 @pytest.fixture
 def rng():
     return np.random.default_rng(20261212)
+
+
+# The suite runs on two pytest-xdist workers (pyproject's addopts). Each module is one
+# xdist group, so its module-scoped programs compile once, in one worker; the README's
+# Python API test joins test_tune's group, whose tuner programs it compiles too (the
+# second builder loads them from the compilation cache). The groups are handed out
+# heaviest first (the measured order of their compile and run time), so that the last
+# group to start is a short one.
+_HEAVY_FIRST = ("test_tune", "test_worstcase", "test_dgsm", "test_distributed", "test_baselines",
+                "test_montecarlo", "test_dynamics_identities", "test_rollout", "test_controller")
+
+
+def _group(item) -> str:
+    if item.name == "test_readme_python_api_examples_run":
+        return "test_tune"
+    return item.module.__name__ if getattr(item, "module", None) else item.nodeid
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {g: i for i, g in enumerate(_HEAVY_FIRST)}
+    items.sort(key=lambda it: rank.get(_group(it), len(rank)))  # stable: file order kept
+    for item in items:
+        item.add_marker(pytest.mark.xdist_group(_group(item)))

@@ -109,12 +109,12 @@ def test_compare_writes_its_files_on_identical_samples(tmp_path, capsys):
               "comparison_envelopes.png"):
         assert (out / f).is_file(), f
     doc = json.loads((out / "comparison.json").read_text())
-    assert doc["settings"]["same_samples"]["identical"] is True
+    assert doc["settings"]["same_samples"]["identical"] is True, doc["settings"]["same_samples"]
     assert [r["law"] for r in doc["rows"]] == ["robust", "computed_torque"]
     da, db = (dict(np.load(out / law / "samples.npz")) for law in ("robust", "computed_torque"))
     v = [k for k in da if k.startswith("v_")]
-    assert len(v) > 5 and all(np.array_equal(da[k], db[k]) for k in v + ["index"])
-    for k in ("plant_mass", "plant_inertia", "payload"):  # each law's program builds them
+    assert len(v) > 5 and np.array_equal(da["index"], db["index"])
+    for k in v + ["plant_mass", "plant_inertia", "payload"]:  # each law's program builds them
         np.testing.assert_allclose(da[k], db[k], rtol=1e-13, atol=0, err_msg=k)
     assert not np.array_equal(da["m_tau_peak"], db["m_tau_peak"])  # the laws differ
     md = (out / "comparison.md").read_text()

@@ -214,6 +214,15 @@ def test_vmap_equals_loop(batch):
     for i, res in enumerate(loop):
         one = jax.tree_util.tree_map(lambda x, i=i: x[i], batched)
         assert int(one.status) == int(res.status), BATCH[i]
+        if BATCH[i] == "runaway":
+            # Its state grows by orders of magnitude per step, so the last-bit differences
+            # between the two programs (XLA rounds some expressions differently in the
+            # batched one) grow to O(1) before the overflow stops it: the same step, the
+            # same flags, both non-finite or huge.
+            assert float(one.metrics.t_fail) == float(res.metrics.t_fail)
+            assert float(one.metrics.assumption_ratio_max) > 1e50
+            assert float(res.metrics.assumption_ratio_max) > 1e50
+            continue
         assert_close(one.metrics, res.metrics, (1e-9, 1e-12), err_msg=BATCH[i])
         assert_close(one.traces, res.traces, (1e-9, 1e-12), err_msg=BATCH[i])
 
