@@ -7,8 +7,9 @@ once with 4160 samples, each in a fresh process, and reports
 * the *marginal* rate ``(4160 - 64) x 1000 / (wall(4160) - wall(64))`` sample-steps/s:
   what one more sample costs, with start-up, compile and report writing cancelled;
 * the engine's own figures from each run's ``summary.json`` (compile and run time);
-  both runs compile cold (``JAXROBUST_COMPILE_CACHE=off``), and a third, smaller pair
-  times a rerun whose programs come from the persistent compilation cache;
+  both runs compile cold (the first fills an empty persistent compilation cache, the
+  second has it off), and a third run repeats the first with its programs loaded from
+  that cache;
 * the peers of :mod:`peers` (a NumPy closed loop and Pinocchio + NumPy, one sample at a
   time, each first checked to agree with the JAX rollout), measured in the same run.
 
@@ -65,15 +66,13 @@ def main():
     steps = int(round(args.duration / args.dt))
     runs = []
     with tempfile.TemporaryDirectory() as tmp:
-        for n in args.samples:
+        cache = Path(tmp) / "xla-cache"  # empty: the first run compiles cold and fills it
+        for n, c in zip(args.samples, (cache, "off"), strict=True):
             print(f"[montecarlo --samples {n}] ...", flush=True)
-            runs.append(run_cli(n, args.duration, args.dt, extra, Path(tmp) / f"mc{n}"))
-        # A rerun, as a user repeats a study: its programs come from the persistent
-        # compilation cache that a first run filled (the two runs above compiled cold).
-        cache = Path(tmp) / "xla-cache"
+            runs.append(run_cli(n, args.duration, args.dt, extra, Path(tmp) / f"mc{n}", c))
+        # A rerun, as a user repeats a study: its programs come from that cache.
         n = args.samples[0]
-        print(f"[montecarlo --samples {n}, twice with a compilation cache] ...", flush=True)
-        run_cli(n, args.duration, args.dt, extra, Path(tmp) / "fill", cache)
+        print(f"[montecarlo --samples {n}, rerun from the compilation cache] ...", flush=True)
         rerun = run_cli(n, args.duration, args.dt, extra, Path(tmp) / "rerun", cache)
     (a, b) = runs
     marginal = (b["samples"] - a["samples"]) * steps / (b["wall_s"] - a["wall_s"])

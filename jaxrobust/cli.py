@@ -23,24 +23,24 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"error: {message}\n")
 
 
-def _common(p: argparse.ArgumentParser, out_default: str):
+def _common(p: argparse.ArgumentParser, out_default: str,
+            duration: tuple[float, str] | None = None):
+    """The flags every command takes; ``duration``: ``(default, why)`` where the command has
+    a horizon of its own (else the scenario's)."""
     p.add_argument("--config", help="scenario TOML file (defaults: the paper's Section VII)")
     p.add_argument("--robot", choices=["puma560", "panda"], help="robot (overrides the config)")
     p.add_argument("--out", default=out_default, help=f"output folder (default {out_default})")
-    p.add_argument("--duration", type=float, help="simulated time, s")
+    if duration is None:
+        p.add_argument("--duration", type=float, help="simulated time, s")
+    else:
+        p.add_argument("--duration", type=float, default=duration[0],
+                       help=f"simulated time, s (default {duration[0]:g}: {duration[1]})")
     p.add_argument("--dt", type=float, help="RK4 step, s")
     p.add_argument("--gains", help="gains TOML file ([gains] table, e.g. written by 'tune')")
     p.add_argument("--float32", action="store_true", help="run in float32 (default float64)")
 
 
 TUNE_DURATION = 1.0  # s, the tuner's default horizon (a scenario's own is a study's)
-
-
-def _help(p: argparse.ArgumentParser, flag: str, text: str) -> None:
-    """Replace the help text of ``p``'s ``flag``."""
-    for a in p._actions:
-        if flag in a.option_strings:
-            a.help = text
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -150,10 +150,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="skip random sampling at equal rollouts (only the pool is drawn)")
     s.add_argument("--no-progress", action="store_true")
     s = sub.add_parser("tune", help="gradient tuning of the gains with optax")
-    _common(s, "runs/tune")
-    s.set_defaults(duration=TUNE_DURATION)
-    _help(s, "--duration", f"simulated time of each training rollout, s (default "
-          f"{TUNE_DURATION:g}: the tuner's horizon, not the scenario's)")
+    _common(s, "runs/tune", duration=(TUNE_DURATION, "each training rollout's, not the "
+                                                    "scenario's"))
     s.add_argument("--iterations", type=int, default=40)
     s.add_argument("--batch", type=int, default=16)
     s.add_argument("--uncertainty", type=float, default=0.2)

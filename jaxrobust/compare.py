@@ -93,14 +93,14 @@ TIMING_FILE = "timing.json"  # in out/<law>/: the timing of the call that ran it
 # What a sample is: its draws (v_*), the true plant, and its index.
 SAMPLE_FIELDS = ("index",)  # bit for bit
 PLANT_FIELDS = ("plant_mass", "plant_inertia", "payload")  # built from the draws v_*
-PLANT_RTOL = 1e-13
+SAMPLE_RTOL = 1e-13
 
 
 def same_samples(results: dict[str, Entry]) -> dict:
     """Whether every law ran the identical samples: ``{"identical", "fields",
     "differ", "max_rel_diff"}``. :data:`SAMPLE_FIELDS` must agree bit for bit, the
     draws ``v_*`` and the plants built from them (:data:`PLANT_FIELDS`) to
-    :data:`PLANT_RTOL`: sample ``i``'s random bits are those of ``(seed, i)`` for every
+    :data:`SAMPLE_RTOL`: sample ``i``'s random bits are those of ``(seed, i)`` for every
     law, but each law's batch program computes the draws and plants from them itself, and
     XLA may round the same expression differently in two programs (seen at ``-O0``: 1 ulp
     of a normalised inertia axis and of the rotated inertia tensors)."""
@@ -119,7 +119,7 @@ def same_samples(results: dict[str, Entry]) -> dict:
             a, b = np.asarray(e.data[k], float), np.asarray(first[k], float)
             d = float(np.max(np.abs(a - b) / np.maximum(np.abs(b), 1e-300), initial=0.0))
             rel = max(rel, d)
-            if not d <= PLANT_RTOL:
+            if not d <= SAMPLE_RTOL:
                 differ.add(k)
     return {"identical": not differ, "fields": exact + close,
             "differ": sorted(differ), "max_rel_diff": rel}

@@ -47,7 +47,7 @@ BATCH = 16  # samples per reverse pass (the memory of the checkpointed rollout g
 
 
 def gradients(scn, spec: perturb.Spec, seed: int, samples: int, metric: str = "e_p_rms", *,
-              batch: int = BATCH, compiler_options=None, progress: bool = False) -> dict:
+              batch: int = BATCH, progress: bool = False) -> dict:
     """``dJ/du`` of the Monte Carlo samples ``0 .. samples-1`` of ``seed``.
 
     Returns NumPy: ``index (N,)``, ``value (N,)`` (the differentiated ``J``: the metric,
@@ -66,7 +66,7 @@ def gradients(scn, spec: perturb.Spec, seed: int, samples: int, metric: str = "e
     c, h = worstcase.box(spec, scn.model, n_dist, dtype)
     sc = worstcase.SearchConfig(metric=metric, starts=1, corners=0, pool=1, seed=seed)
     f, cfg = worstcase.evaluate_function(scn, spec, sc, checkpoint=True)
-    grad_fn = jax.jit(worstcase.box_gradient(f, c, h), compiler_options=compiler_options)
+    grad_fn = jax.jit(worstcase.box_gradient(f, c, h))
 
     def points(idx):
         v = jax.vmap(lambda i: perturb.sample_variates(spec, seed, i, scn.model, n_dist,

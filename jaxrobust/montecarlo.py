@@ -449,6 +449,3 @@ def command_spec(scn: S.Scenario, uncertainty: float, plant_set: str | None = No
     except ValueError as e:
         raise ConfigError(str(e)) from None
     return spec
-
-
-

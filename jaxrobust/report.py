@@ -527,6 +527,7 @@ COMPARISON_COLUMNS = (  # (row key, markdown header)
 
 def render_comparison(rows: list, meta: dict) -> str:
     """``comparison.md``: the side-by-side table of :func:`jaxrobust.compare.rows`."""
+    from jaxrobust import compare
     cols = [(k, h) for k, h in COMPARISON_COLUMNS if k in rows[0]]
     lines = [
         f"# Baseline controllers on the same samples: {meta['robot']}, {meta['task']} task",
@@ -537,7 +538,7 @@ def render_comparison(rows: list, meta: dict) -> str:
         f"spec: max ||e_p|| after T_s < {meta['spec_p']:g} m. Identical plants, disturbances "
         f"and starts for every law: {meta['same_samples']['identical']} (checked on "
         f"{len(meta['same_samples']['fields'])} per-sample fields: the indices bit for bit, "
-        f"the draws and the plants built from them to 1e-13). Wall time of the "
+        f"the draws and the plants built from them to {compare.SAMPLE_RTOL:g}). Wall time of the "
         f"{len(rows)} Monte Carlo runs: {meta['wall_s']:.0f} s.",
         "",
         "Quantiles cover each law's non-stopped samples; P(spec) and the bound count every "

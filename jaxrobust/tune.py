@@ -44,7 +44,6 @@ from __future__ import annotations
 import dataclasses
 import time
 from dataclasses import dataclass
-from functools import partial
 from typing import TYPE_CHECKING, NamedTuple
 
 import jax
@@ -56,7 +55,7 @@ from jaxrobust import controller as ctl
 from jaxrobust import perturb
 from jaxrobust import rollout as ro
 from jaxrobust.config import GAIN_FIELDS, ConfigError
-from jaxrobust.stiffness import min_inertia, robust_rate
+from jaxrobust.stiffness import ZOH_STABILITY_LIMIT, min_inertia, robust_rate
 
 if TYPE_CHECKING:
     from jaxrobust.scenario import Scenario
@@ -79,7 +78,7 @@ class Objective:
     w_stiff: float = 100.0
     stiff_limit: float = 2.6
     control_rate: float | None = None  # Hz: a sampled servo's rate, a constraint if given
-    zoh_limit: float = 1.8
+    zoh_limit: float = 0.9 * ZOH_STABILITY_LIMIT  # 1.8: period x rate, with a margin
     cvar_weight: float = 0.0
     cvar_alpha: float = 0.9
 
@@ -244,9 +243,9 @@ _PROGRAMS: dict = {}
 
 
 def program(kind: str, scn: Scenario, obj: Objective, cfg: ro.RolloutConfig, batch: Batch,
-            mask: Params | None = None, compiler_options: dict | None = None):
+            mask: Params | None = None):
     """A compiled tuning program, built once per (kind, scenario, objective, rollout
-    config, batch size, options) and shared by :func:`tune`, :func:`random_search`,
+    config, batch size) and shared by :func:`tune`, :func:`random_search`,
     :func:`evaluate` and the tests:
 
     * ``"loss"``: ``f(p, base, mask, batch) -> (loss, (J, metrics, status))``;
@@ -265,8 +264,7 @@ def program(kind: str, scn: Scenario, obj: Objective, cfg: ro.RolloutConfig, bat
     size = int(np.shape(batch.keys)[0])
     fixed = None if kind != "forward" else tuple(
         tuple(np.ravel(np.asarray(m)).tolist()) for m in mask)
-    opts = tuple(sorted((compiler_options or {}).items()))
-    key = (kind, id(scn), obj, cfg, size, fixed, opts)
+    key = (kind, id(scn), obj, cfg, size, fixed)
     if key in _PROGRAMS:
         return _PROGRAMS[key][1]
 
@@ -283,7 +281,7 @@ def program(kind: str, scn: Scenario, obj: Objective, cfg: ro.RolloutConfig, bat
             return loss_function(scn, base, mask_, obj, cfg)(p, b)
 
     example_mask = masks(scn.gains) if mask is None else mask
-    compiled = jax.jit(f, compiler_options=compiler_options).lower(
+    compiled = jax.jit(f).lower(
         from_gains(scn.gains), scn.gains, example_mask, batch).compile()
     _PROGRAMS[key] = (scn, compiled)  # holding scn keeps its id unique
     return compiled
@@ -350,8 +348,8 @@ def horizon_cost_function(scn: Scenario, spec: perturb.Spec, *, seed: int = 0,
 
 
 def gradient_vs_horizon(scn: Scenario, spec: perturb.Spec, gains: dict, *, seed: int = 0,
-                        size: int = 2, freeze=DEFAULT_FROZEN, obj: Objective = Objective(),
-                        compiler_options=None) -> dict:
+                        size: int = 2, freeze=DEFAULT_FROZEN,
+                        obj: Objective = Objective()) -> dict:
     """The norm of ``d J(h) / d log-gains`` against the horizon ``h`` for every trace time
     at once (forward-mode sensitivities of :func:`horizon_cost_function`), for each set of
     ``gains`` (``{label: Gains}``; one compile for all of them).
@@ -361,7 +359,7 @@ def gradient_vs_horizon(scn: Scenario, spec: perturb.Spec, gains: dict, *, seed:
     ``grad_norm`` and ``grad`` (``{field: (*field shape, K)}``)."""
     f, mask = horizon_cost_function(scn, spec, seed=seed, size=size, freeze=freeze, obj=obj)
 
-    @partial(jax.jit, compiler_options=compiler_options)
+    @jax.jit
     def run(p):
         value, jac, h = forward_jacobian(f, p, mask)
         sq = sum(jnp.sum(x**2, axis=tuple(range(x.ndim - 1)))
@@ -391,8 +389,7 @@ class TuneResult(NamedTuple):
 def tune(scn: Scenario, spec: perturb.Spec, *, iterations: int = 40, batch: int = 16,
          val_batch: int | None = None, seed: int = 0, lr: float = 0.05,
          freeze=DEFAULT_FROZEN, obj: Objective = Objective(), patience: int = 10,
-         gradient: str = "reverse", progress: bool = True,
-         compiler_options: dict | None = None) -> TuneResult:
+         gradient: str = "reverse", progress: bool = True) -> TuneResult:
     """Adam on the log-gains over a training batch, early-stopped on a validation batch.
     ``gradient``: ``"reverse"`` (default, as the CLI) or ``"forward"`` mode
     (:func:`value_and_grad`). The gradient and the validation loss are the shared
@@ -410,8 +407,8 @@ def tune(scn: Scenario, spec: perturb.Spec, *, iterations: int = 40, batch: int 
     p = from_gains(base)
     state = opt.init(p)
     t0 = time.perf_counter()
-    vg = program(gradient, scn, obj, cfg, train, mask, compiler_options)
-    val_loss = program("loss", scn, obj, cfg, val, compiler_options=compiler_options)
+    vg = program(gradient, scn, obj, cfg, train, mask)
+    val_loss = program("loss", scn, obj, cfg, val)
 
     @jax.jit
     def update(p, state, g):
@@ -476,15 +473,14 @@ def _bar_update(bar, it, train, val):
 
 def random_search(scn: Scenario, spec: perturb.Spec, rollouts: int, *, batch: int = 16,
                   seed: int = 0, sigma: float = 0.3, freeze=DEFAULT_FROZEN,
-                  obj: Objective = Objective(),
-                  compiler_options: dict | None = None) -> tuple[ctl.Gains, list]:
+                  obj: Objective = Objective()) -> tuple[ctl.Gains, list]:
     """Gradient-free baseline: ``(1 + 1)``-style random search in log space on the same
     training batch, ``rollouts`` rollouts in all (``rollouts // batch`` candidates)."""
     cfg = dataclasses.replace(scn.rollout, traces="none")
     base = scn.gains
     mask = masks(base, freeze)
     train = make_batch(scn, spec, seed, batch)
-    prog = program("loss", scn, obj, cfg, train, compiler_options=compiler_options)
+    prog = program("loss", scn, obj, cfg, train)
     loss = lambda p, b: prog(p, base, mask, b)[0]
     p = from_gains(base)
     best = float(loss(p, train))
@@ -506,15 +502,13 @@ def random_search(scn: Scenario, spec: perturb.Spec, rollouts: int, *, batch: in
 
 
 def evaluate(scn: Scenario, spec: perturb.Spec, gains: ctl.Gains, seed: int, size: int,
-             obj: Objective = Objective(), compiler_options: dict | None = None) -> dict:
+             obj: Objective = Objective()) -> dict:
     """Mean cost and metrics of ``gains`` on a batch (the held-out test batch)."""
     cfg = dataclasses.replace(scn.rollout, traces="none")
     base = gains
     mask = masks(gains, FIELDS)  # everything frozen: evaluate ``gains`` as they are
     b = make_batch(scn, spec, seed, size)
-    value, (J, m, status) = program("loss", scn, obj, cfg, b,
-                                    compiler_options=compiler_options)(
-        from_gains(gains), base, mask, b)
+    value, (J, m, status) = program("loss", scn, obj, cfg, b)(from_gains(gains), base, mask, b)
     stopped = (np.asarray(status) & cfg.stop_mask) != 0
     rate = float(robust_rate(gains, min_inertia(scn)))
     servo = {} if obj.control_rate is None else {

@@ -214,7 +214,7 @@ def _stack(trees):
 
 
 def search(scn: Scenario, spec: perturb.Spec, sc: SearchConfig = SearchConfig(), *,
-           progress: bool = True, compiler_options=None) -> dict:
+           progress: bool = True) -> dict:
     """Run the worst-case search (module docstring). Returns a dict of NumPy results:
     ``history`` (``(iterations + 1, starts)`` true metric, score and status per start and
     iteration; row ``k`` is the point after ``k`` steps), ``starts`` (labels), ``random``
@@ -232,11 +232,10 @@ def search(scn: Scenario, spec: perturb.Spec, sc: SearchConfig = SearchConfig(),
     R = sc.rollouts if sc.random_comparison else sc.pool
     f_eval, cfg = evaluate_function(scn, spec, sc, checkpoint=False)
     f_grad, _ = evaluate_function(scn, spec, sc, checkpoint=True)
-    jit = lambda fn: jax.jit(fn, compiler_options=compiler_options)
 
     draws_b = jax.jit(jax.vmap(lambda i: perturb.sample_variates(spec, sc.seed, i, scn.model,
                                                                  n_dist, dtype)))
-    forward = jit(jax.vmap(lambda v, fx, a: f_eval(v, fx, a)[1], in_axes=(0, 0, None)))
+    forward = jax.jit(jax.vmap(lambda v, fx, a: f_eval(v, fx, a)[1], in_axes=(0, 0, None)))
     opt = optax.adam(sc.lr)
     gradient = box_gradient(f_grad, c, h)
 
@@ -247,7 +246,7 @@ def search(scn: Scenario, spec: perturb.Spec, sc: SearchConfig = SearchConfig(),
         u = jax.tree_util.tree_map(lambda x: jnp.clip(x, -1.0, 1.0), optax.apply_updates(u, upd))
         return u, state, sur, aux
 
-    step = jit(step)
+    step = jax.jit(step)
     timing = {"compile_s": 0.0}
 
     # 1. Random samples (the first `pool` are the search's pool), in batches of `starts`.

@@ -54,9 +54,10 @@ def compile_cache_dir(environ=None) -> str | None:
 
     A study, a sweep or a tuning run that repeats a program compiled before (the same
     scenario structure, chunk, horizon and XLA flags; samples, seeds, gains and plants are
-    run-time arguments) loads it from disk in about a second instead of compiling it again
-    (the Monte Carlo program: ~30 s here). ``$JAXROBUST_COMPILE_CACHE`` names the folder;
-    ``off`` (or ``0``, ``false``, empty) turns the cache off; unset: the folder
+    run-time arguments) loads it from disk instead of compiling it again (measured: a
+    64-sample Monte Carlo rerun reached its rollouts after 12.7 s of tracing, lowering and
+    loading, against 34-48 s cold; ``benchmarks/mc_rate.py``). ``$JAXROBUST_COMPILE_CACHE``
+    names the folder; ``off`` (or ``0``, ``false``, empty) turns the cache off; unset: the folder
     ``jaxrobust/xla`` under ``$XDG_CACHE_HOME`` (default ``~/.cache``). A user's own
     ``JAX_COMPILATION_CACHE_DIR`` takes precedence (JAX reads it itself): None here.
     The folder is not size-limited (JAX's limit needs the ``filelock`` package): a program

@@ -114,7 +114,7 @@ def test_gradient_vs_horizon_matches_finite_differences(setup):
 def test_tuner_lowers_validation_loss_and_keeps_frozen(setup):
     scn, spec, _, _, batch = setup
     # The tuner runs the shared programs: those of the gradient tests (the same scenario,
-    # rollout, objective, batch size and options), so it compiles nothing of its own but
+    # rollout, objective and batch size), so it compiles nothing of its own but
     # the optimiser's update.
     _program("reverse", scn, batch), _program("loss", scn, batch)
     before = set(tune._PROGRAMS)
