@@ -1,15 +1,16 @@
 """Cost of one tuning gradient against one forward pass, and the gradient norm vs horizon.
 
-The loss is the tuner's own (:func:`jaxrobust.tune.loss_function`: the mean tracking +
+The programs are the tuner's own (:func:`jaxrobust.tune.program`: the mean tracking +
 torque + limit cost of a batch of perturbed PUMA rollouts, paper scenario, 20 %
-uncertainty, gains (51) in log space). For each horizon: the forward loss and its
-reverse-mode gradient (``jax.value_and_grad``) with the RK4 step under
-``jax.checkpoint`` (as the tuner runs it) and, with ``--no-checkpoint-too``, without.
-Unless ``--no-forward``, also the forward-mode gradient (:func:`jaxrobust.tune.value_and_grad`
-with ``mode="forward"``: one ``jvp`` per tuned log-gain, all carried through the
-rollout together). Each program is lowered and compiled first (timed apart), then run
-best of ``--repeats`` with ``block_until_ready``. Memory is XLA's own estimate of the
-program's temporaries (``compiled.memory_analysis().temp_size_in_bytes``), not RSS.
+uncertainty, gains (51) in log space; the batch split over the local devices as
+``jaxrobust tune`` splits it). For each horizon: the forward loss (``"loss"``) and its
+reverse-mode gradient (``"reverse"``) with the RK4 step under ``jax.checkpoint`` (as the
+tuner runs it) and, with ``--no-checkpoint-too``, without. Unless ``--no-forward``, also
+the forward-mode gradient (``"forward"``: one ``jvp`` per tuned log-gain, one after
+another). Each program is built first (tracing, lowering and compiling, timed together),
+then run best of ``--repeats`` with ``block_until_ready``. Memory is XLA's own estimate of
+the program's temporaries (``memory_analysis().temp_size_in_bytes``), not RSS. Devices:
+one per core, as the commands start XLA (``--devices`` to choose).
 
     python benchmarks/gradients.py                                  # batch 8, 0.25/0.5/1 s
     python benchmarks/gradients.py --batch 64 --horizons 2,10,20    # the issue's sizes (slow)
@@ -26,14 +27,11 @@ import time
 from pathlib import Path
 
 import jax
+import numpy as np
+import optax
 
-jax.config.update("jax_enable_x64", True)
-
-import numpy as np  # noqa: E402
-import optax  # noqa: E402
-
-from jaxrobust import perturb, tune  # noqa: E402
-from jaxrobust import scenario as S  # noqa: E402
+from jaxrobust import perturb, tune
+from jaxrobust import scenario as S
 
 
 def _time(f, *args, repeats):
@@ -45,15 +43,14 @@ def _time(f, *args, repeats):
     return best, out
 
 
-def _program(fn, args):
+def _program(kind, scn, cfg, batch, mask):
+    """The tuner's program of ``kind``, built (traced, lowered, compiled) and timed."""
     t0 = time.perf_counter()
-    lowered = jax.jit(fn).lower(*args)
-    t1 = time.perf_counter()
-    compiled = lowered.compile()
-    t2 = time.perf_counter()
-    mem = compiled.memory_analysis()
+    prog = tune.program(kind, scn, tune.Objective(), cfg, batch, mask)
+    build = time.perf_counter() - t0
+    mem = getattr(prog, "compiled", prog).memory_analysis()
     temp = getattr(mem, "temp_size_in_bytes", float("nan")) if mem is not None else float("nan")
-    return compiled, t1 - t0, t2 - t1, temp
+    return prog, build, temp
 
 
 def measure(horizon, batch, dt, repeats, variants):
@@ -62,24 +59,26 @@ def measure(horizon, batch, dt, repeats, variants):
     mask = tune.masks(scn.gains)
     p = tune.from_gains(scn.gains)
     b = tune.make_batch(scn, spec, 0, batch)
+    args = (p, scn.gains, mask, b)
+    devices = tune.batch_mesh(batch)
+    devices = 1 if devices is None else int(devices.devices.size)
     rows = []
     cfg = dataclasses.replace(scn.rollout, traces="none")
-    loss = tune.loss_function(scn, scn.gains, mask, tune.Objective(), cfg)
-    fwd, lo, co, temp = _program(lambda p_, b_: loss(p_, b_)[0], (p, b))
-    t_fwd, value = _time(fwd, p, b, repeats=repeats)
-    rows.append({"horizon_s": horizon, "batch": batch, "program": "forward", "lower_s": lo,
-                 "compile_s": co, "run_s": t_fwd, "temp_MB": temp / 2**20,
+    fwd, build, temp = _program("loss", scn, cfg, b, mask)
+    t_fwd, (value, _) = _time(fwd, *args, repeats=repeats)
+    rows.append({"horizon_s": horizon, "batch": batch, "devices": devices, "program": "forward",
+                 "build_s": build, "run_s": t_fwd, "temp_MB": temp / 2**20,
                  "loss": float(value)})
     names = {("reverse", True): "grad, checkpoint", ("reverse", False): "grad, no checkpoint",
              ("forward", False): "grad, forward mode"}
     for mode, ckpt in variants:
         cfg = dataclasses.replace(scn.rollout, traces="none", checkpoint=ckpt)
-        loss = tune.loss_function(scn, scn.gains, mask, tune.Objective(), cfg)
-        g, lo, co, temp = _program(tune.value_and_grad(loss, mask, mode), (p, b))
-        t_g, ((val, _), gr) = _time(g, p, b, repeats=repeats)
-        rows.append({"horizon_s": horizon, "batch": batch, "program": names[mode, ckpt],
-                     "lower_s": lo, "compile_s": co, "run_s": t_g, "temp_MB": temp / 2**20,
-                     "loss": float(val), "grad_over_forward": t_g / t_fwd,
+        g, build, temp = _program(mode, scn, cfg, b, mask)
+        t_g, ((val, _), gr) = _time(g, *args, repeats=repeats)
+        rows.append({"horizon_s": horizon, "batch": batch, "devices": devices,
+                     "program": names[mode, ckpt], "build_s": build, "run_s": t_g,
+                     "temp_MB": temp / 2**20, "loss": float(val),
+                     "grad_over_forward": t_g / t_fwd,
                      "grad_norm": float(optax.tree.norm(gr)),
                      "grad_finite": bool(np.all([np.all(np.isfinite(x))
                                                  for x in jax.tree_util.tree_leaves(gr)]))})
@@ -96,8 +95,12 @@ def main() -> None:
                     help="also the gradient without jax.checkpoint (memory grows with T)")
     ap.add_argument("--no-forward", action="store_true",
                     help="skip the forward-mode gradient (tune.value_and_grad(mode='forward'))")
+    ap.add_argument("--devices", type=int, help="XLA host devices (default: one per core)")
     ap.add_argument("--out", default="benchmarks/results/gradients.json")
     args = ap.parse_args()
+    from jaxrobust.xla_setup import configure_host
+    configure_host(args.devices)  # before the CPU backend starts; no compilation cache
+    jax.config.update("jax_enable_x64", True)
     variants = [("reverse", True)]
     if args.no_checkpoint_too:
         variants.append(("reverse", False))
@@ -107,8 +110,8 @@ def main() -> None:
     for h in (float(x) for x in args.horizons.split(",")):
         rows += measure(h, args.batch, args.dt, args.repeats, variants)
         for r in rows[-1 - len(variants):]:
-            print(f"T={r['horizon_s']:g} s B={r['batch']} {r['program']:<20} lower "
-                  f"{r['lower_s']:5.1f} s compile {r['compile_s']:5.1f} s run {r['run_s']:7.3f} s"
+            print(f"T={r['horizon_s']:g} s B={r['batch']} on {r['devices']} {r['program']:<20} "
+                  f"build {r['build_s']:5.1f} s run {r['run_s']:7.3f} s"
                   f" temp {r['temp_MB']:8.1f} MB"
                   + (f" grad/fwd {r['grad_over_forward']:.2f} |grad| {r['grad_norm']:.3g}"
                      if "grad_norm" in r else ""), flush=True)

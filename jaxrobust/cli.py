@@ -152,12 +152,14 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("tune", help="gradient tuning of the gains with optax")
     _common(s, "runs/tune", duration=(TUNE_DURATION, "each training rollout's, not the "
                                                     "scenario's"))
-    s.add_argument("--iterations", type=int, default=40)
+    s.add_argument("--iterations", type=int, default=20,
+                   help="Adam iterations (default 20: with the default --lr 0.2, 18.7x lower "
+                        "held-out tracking cost than the gains (51), benchmarks/RESULTS.md)")
     s.add_argument("--batch", type=int, default=16)
     s.add_argument("--uncertainty", type=float, default=0.2)
     s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--lr", type=float, default=0.05,
-                   help="Adam learning rate in log-gain space (default 0.05; Adam moves each "
+    s.add_argument("--lr", type=float, default=0.2,
+                   help="Adam learning rate in log-gain space (default 0.2; Adam moves each "
                         "log-gain by about lr per iteration, so iterations x lr bounds the change)")
     s.add_argument("--gradient", choices=("reverse", "forward"), default="reverse",
                    help="reverse mode with jax.checkpoint (default) or forward-mode "

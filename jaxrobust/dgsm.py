@@ -65,8 +65,7 @@ def gradients(scn, spec: perturb.Spec, seed: int, samples: int, metric: str = "e
     n_dist = scn.disturbance.amplitude.shape[1]
     c, h = worstcase.box(spec, scn.model, n_dist, dtype)
     sc = worstcase.SearchConfig(metric=metric, starts=1, corners=0, pool=1, seed=seed)
-    f, cfg = worstcase.evaluate_function(scn, spec, sc, checkpoint=True)
-    grad_fn = jax.jit(worstcase.box_gradient(f, c, h))
+    cfg = montecarlo.mc_rollout_config(scn)
 
     def points(idx):
         v = jax.vmap(lambda i: perturb.sample_variates(spec, seed, i, scn.model, n_dist,
@@ -85,7 +84,7 @@ def gradients(scn, spec: perturb.Spec, seed: int, samples: int, metric: str = "e
         u, fixed = points(jnp.asarray(idx_all[b * batch:(b + 1) * batch]))
         if compiled is None:
             t0 = time.perf_counter()
-            compiled = grad_fn.lower(u, fixed, arrays).compile()
+            compiled = worstcase.gradient_program(scn, spec, sc, u, fixed, arrays)
             timing["compile_s"] = time.perf_counter() - t0
             if progress:
                 print(f"compiled the gradient program ({batch} samples per batch) in "

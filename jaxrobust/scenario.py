@@ -18,6 +18,7 @@ default disturbance is a sinusoid per joint (``[disturbance]``), a bounded
 from __future__ import annotations
 
 import copy
+import hashlib
 import math
 from dataclasses import dataclass, replace
 from typing import Any
@@ -75,6 +76,21 @@ class Scenario:
 
     def with_rollout(self, **changes) -> Scenario:
         return replace(self, rollout=replace(self.rollout, **changes))
+
+
+def content_key(scn: Scenario) -> tuple:
+    """``scn`` by content, as a key of compiled programs that bake it in (the tuner's,
+    the worst-case gradient's): two scenarios built alike (the same file and overrides,
+    e.g. a script's and a test's) share their programs."""
+    parts = (scn.plant, scn.model, scn.gains, scn.trajectory, scn.disturbance, scn.init,
+             scn.noise, scn.obstacles)
+    leaves, treedef = jax.tree_util.tree_flatten(parts)
+    h = hashlib.sha256(str(treedef).encode())
+    for x in leaves:
+        a = np.asarray(x)
+        h.update(f"{a.dtype}{a.shape}".encode())
+        h.update(a.tobytes())
+    return h.hexdigest(), scn.rollout, scn.controller
 
 
 def run_rollout(args, cfg, ctrl, noise, obstacles, key=None):

@@ -32,9 +32,11 @@ The paper tuned (51) by hand. :func:`tune` makes that a repeatable optimisation:
   control rate (:class:`Objective`).
 * Gradients: reverse mode through the ``lax.scan`` rollout with the RK4 step under
   ``jax.checkpoint`` (``RolloutConfig(checkpoint=True)``) so memory stays bounded,
-  ``optax.adam`` with a cosine-decay schedule and global-norm clipping; the
-  gradient step and the optimiser update are one ``jit``. Early stopping on the
-  validation batch; the final report is on the held-out test batch.
+  ``optax.adam`` with a cosine-decay schedule and global-norm clipping. Each batch is
+  split over the local devices (:func:`batch_mesh`; the ``jaxrobust`` commands create
+  one XLA host device per core, :mod:`jaxrobust.xla_setup`), as the Monte Carlo splits
+  its chunks. Early stopping on the validation batch; the final report is on the
+  held-out test batch.
 * A gradient-free baseline at the same number of rollouts (:func:`random_search`,
   log-normal perturbations of the best point) on the same batches.
 """
@@ -55,6 +57,7 @@ from jaxrobust import controller as ctl
 from jaxrobust import perturb
 from jaxrobust import rollout as ro
 from jaxrobust.config import GAIN_FIELDS, ConfigError
+from jaxrobust.scenario import content_key
 from jaxrobust.stiffness import ZOH_STABILITY_LIMIT, min_inertia, robust_rate
 
 if TYPE_CHECKING:
@@ -175,8 +178,12 @@ def stiffness_penalty(gains: ctl.Gains, lam_min, dt, obj: Objective):
 
 
 def loss_function(scn: Scenario, base: ctl.Gains, mask: Params, obj: Objective,
-                  cfg: ro.RolloutConfig):
-    """``loss(params, batch) -> (loss, (J (B,), metrics, status))``."""
+                  cfg: ro.RolloutConfig, mesh=None):
+    """``loss(params, batch) -> (loss, (J (B,), metrics, status))``. ``mesh``: a
+    :func:`batch_mesh` whose ``"samples"`` axis splits the batch over its devices
+    (``jax.shard_map``; XLA:CPU runs a program on about one core, as in
+    :mod:`jaxrobust.montecarlo`); the gains are replicated, and reverse mode sums
+    their cotangents over the devices. ``None``: one device."""
     n = scn.model.dof
     duration = cfg.n_steps * cfg.dt
 
@@ -193,10 +200,17 @@ def loss_function(scn: Scenario, base: ctl.Gains, mask: Params, obj: Objective,
     with jax.ensure_compile_time_eval():  # a constant, also when built inside a jit
         lam_min = min_inertia(scn)
 
+    samples = jax.vmap(per_sample, in_axes=(None, 0, 0, 0, 0))
+    if mesh is not None:
+        from jax.sharding import PartitionSpec
+        split, whole = PartitionSpec("samples"), PartitionSpec()
+        samples = jax.shard_map(samples, mesh=mesh, in_specs=(whole, split, split, split, split),
+                                out_specs=split, check_vma=False)
+
     def loss(p: Params, batch: Batch):
         gains = to_gains(p, base, mask)
-        J, m, status = jax.vmap(per_sample, in_axes=(None, 0, 0, 0, 0))(
-            gains, batch.plants, batch.disturbances, batch.inits, batch.keys)
+        J, m, status = samples(gains, batch.plants, batch.disturbances, batch.inits,
+                               batch.keys)
         # Keep the loop inside RK4's stability region: past it the simulated loop
         # chatters and a lower cost is an artefact of dt, not a better controller.
         pen = stiffness_penalty(gains, lam_min, cfg.dt, obj)
@@ -255,36 +269,85 @@ def program(kind: str, scn: Scenario, obj: Objective, cfg: ro.RolloutConfig, bat
       ``mask``, so ``mask`` is fixed in the program (and part of the key); elsewhere the
       base gains and the mask are arguments: evaluating other gains, or freezing other
       parameters, reuses the program.
-    """
-    if kind not in PROGRAM_KINDS:
-        raise ConfigError(f"program kind {kind!r} is not allowed; expected one of "
-                          f"{PROGRAM_KINDS}")
-    if kind == "loss":
-        cfg = dataclasses.replace(cfg, checkpoint=False)  # no backward pass to bound
-    size = int(np.shape(batch.keys)[0])
-    fixed = None if kind != "forward" else tuple(
-        tuple(np.ravel(np.asarray(m)).tolist()) for m in mask)
-    key = (kind, id(scn), obj, cfg, size, fixed)
-    if key in _PROGRAMS:
-        return _PROGRAMS[key][1]
 
+    The batch is split over :func:`batch_mesh` ``(batch size)``'s devices.
+    """
+    return programs([(kind, scn, obj, cfg, batch, mask)])[0]
+
+
+def programs(requests) -> list:
+    """:func:`program` for each ``(kind, scn, obj, cfg, batch, mask)`` of ``requests``;
+    those not built yet are traced one after another and compiled at the same time, one
+    thread each (XLA compiles a program on one core: the tuner's gradient and validation
+    programs then take the longer one's time, not the sum)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    keys, todo = [], {}
+    with ThreadPoolExecutor(max(1, len(requests))) as pool:
+        for kind, scn, obj, cfg, batch, mask in requests:
+            if kind not in PROGRAM_KINDS:
+                raise ConfigError(f"program kind {kind!r} is not allowed; expected one of "
+                                  f"{PROGRAM_KINDS}")
+            if kind == "loss":
+                cfg = dataclasses.replace(cfg, checkpoint=False)  # no backward pass to bound
+            size = int(np.shape(batch.keys)[0])
+            fixed = None if kind != "forward" else tuple(
+                tuple(np.ravel(np.asarray(m)).tolist()) for m in mask)
+            mesh = batch_mesh(size)
+            key = (kind, content_key(scn), obj, cfg, size, fixed, mesh)
+            keys.append(key)
+            if key not in _PROGRAMS and key not in todo:
+                lowered, wrap = _lower(kind, scn, obj, cfg, batch, mask, mesh)
+                # compiles while the next request is traced
+                todo[key] = (pool.submit(lowered.compile), wrap)
+        for key, (fut, wrap) in todo.items():
+            _PROGRAMS[key] = wrap(fut.result())
+    return [_PROGRAMS[k] for k in keys]
+
+
+def _lower(kind, scn, obj, cfg, batch, mask, mesh):
+    """``(lowered, wrap)``: the program of :func:`programs`, lowered, and what makes the
+    callable from its compiled form."""
     if kind == "forward":
         def f(p, base, mask_, b):
-            loss = loss_function(scn, base, mask, obj, cfg)
+            loss = loss_function(scn, base, mask, obj, cfg, mesh)
             return value_and_grad(loss, mask, "forward")(p, b)
     elif kind == "reverse":
         def f(p, base, mask_, b):
-            return value_and_grad(loss_function(scn, base, mask_, obj, cfg), mask_,
+            return value_and_grad(loss_function(scn, base, mask_, obj, cfg, mesh), mask_,
                                   "reverse")(p, b)
     else:
         def f(p, base, mask_, b):
-            return loss_function(scn, base, mask_, obj, cfg)(p, b)
+            return loss_function(scn, base, mask_, obj, cfg, mesh)(p, b)
 
     example_mask = masks(scn.gains) if mask is None else mask
-    compiled = jax.jit(f).lower(
-        from_gains(scn.gains), scn.gains, example_mask, batch).compile()
-    _PROGRAMS[key] = (scn, compiled)  # holding scn keeps its id unique
-    return compiled
+    args = (from_gains(scn.gains), scn.gains, example_mask, batch)
+    if mesh is None:
+        return jax.jit(f).lower(*args), lambda compiled: compiled
+    from jax.sharding import NamedSharding, PartitionSpec
+    whole = NamedSharding(mesh, PartitionSpec())
+    split = NamedSharding(mesh, PartitionSpec("samples"))
+    shardings = (whole, whole, whole, jax.tree_util.tree_map(lambda _: split, batch))
+
+    def wrap(compiled):
+        def run(*a):  # the arguments onto the program's devices (a no-op once there)
+            return compiled(*jax.device_put(a, shardings))
+        run.compiled = compiled  # as the one-device program is: its memory_analysis() etc.
+        return run
+
+    return jax.jit(f, in_shardings=shardings).lower(*args), wrap
+
+
+def batch_mesh(size: int):
+    """The devices a tuning batch of ``size`` samples is split over: the most local
+    devices (``jax.local_devices()``; the ``jaxrobust`` commands make one per core) that
+    divide ``size`` evenly, as a one-axis ``"samples"`` mesh; None for one device."""
+    devices = jax.local_devices()
+    d = max(k for k in range(1, len(devices) + 1) if size % k == 0)
+    if d == 1:
+        return None
+    from jax.sharding import Mesh
+    return Mesh(np.asarray(devices[:d]), ("samples",))
 
 
 def forward_jacobian(f, p: Params, mask: Params):
@@ -386,8 +449,8 @@ class TuneResult(NamedTuple):
     timing: dict
 
 
-def tune(scn: Scenario, spec: perturb.Spec, *, iterations: int = 40, batch: int = 16,
-         val_batch: int | None = None, seed: int = 0, lr: float = 0.05,
+def tune(scn: Scenario, spec: perturb.Spec, *, iterations: int = 20, batch: int = 16,
+         val_batch: int | None = None, seed: int = 0, lr: float = 0.2,
          freeze=DEFAULT_FROZEN, obj: Objective = Objective(), patience: int = 10,
          gradient: str = "reverse", progress: bool = True) -> TuneResult:
     """Adam on the log-gains over a training batch, early-stopped on a validation batch.
@@ -407,8 +470,8 @@ def tune(scn: Scenario, spec: perturb.Spec, *, iterations: int = 40, batch: int 
     p = from_gains(base)
     state = opt.init(p)
     t0 = time.perf_counter()
-    vg = program(gradient, scn, obj, cfg, train, mask)
-    val_loss = program("loss", scn, obj, cfg, val)
+    vg, val_loss = programs([(gradient, scn, obj, cfg, train, mask),
+                             ("loss", scn, obj, cfg, val, None)])
 
     @jax.jit
     def update(p, state, g):

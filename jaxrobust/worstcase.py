@@ -49,6 +49,7 @@ import optax
 from jaxrobust import montecarlo, perturb, stats, uub
 from jaxrobust import rollout as ro
 from jaxrobust.config import ConfigError
+from jaxrobust.scenario import content_key
 
 if TYPE_CHECKING:
     from jaxrobust.scenario import Scenario
@@ -198,6 +199,25 @@ def box_gradient(f, c: dict, h: dict):
     return g
 
 
+_GRADIENTS: dict = {}
+
+
+def gradient_program(scn: Scenario, spec: perturb.Spec, sc: SearchConfig, u, fixed, arrays):
+    """The compiled :func:`box_gradient` of :func:`evaluate_function` (RK4 step
+    checkpointed) for a batch shaped as ``u, fixed`` (``arrays``: the scenario's, a
+    run-time argument). One per scenario content, perturbation, metric and surrogate, and
+    batch shape: :func:`search` and :func:`jaxrobust.dgsm.gradients` share it."""
+    leaves = jax.tree_util.tree_leaves((u, fixed, arrays))
+    key = (content_key(scn), spec, sc.metric, sc.surrogate, sc.temperature,
+           jax.tree_util.tree_structure((u, fixed, arrays)),
+           tuple((np.shape(x), str(jnp.result_type(x))) for x in leaves))
+    if key not in _GRADIENTS:
+        c, h = box(spec, scn.model, scn.disturbance.amplitude.shape[1], scn.init.q.dtype)
+        f, _ = evaluate_function(scn, spec, sc, checkpoint=True)
+        _GRADIENTS[key] = jax.jit(box_gradient(f, c, h)).lower(u, fixed, arrays).compile()
+    return _GRADIENTS[key]
+
+
 def split(v: dict):
     """``(box variates, fixed)``: the variates split into box coordinates and the
     directions and noise key (:data:`NOT_BOX`)."""
@@ -231,22 +251,18 @@ def search(scn: Scenario, spec: perturb.Spec, sc: SearchConfig = SearchConfig(),
     S_ = sc.starts
     R = sc.rollouts if sc.random_comparison else sc.pool
     f_eval, cfg = evaluate_function(scn, spec, sc, checkpoint=False)
-    f_grad, _ = evaluate_function(scn, spec, sc, checkpoint=True)
 
     draws_b = jax.jit(jax.vmap(lambda i: perturb.sample_variates(spec, sc.seed, i, scn.model,
                                                                  n_dist, dtype)))
     forward = jax.jit(jax.vmap(lambda v, fx, a: f_eval(v, fx, a)[1], in_axes=(0, 0, None)))
     opt = optax.adam(sc.lr)
-    gradient = box_gradient(f_grad, c, h)
 
-    def step(u, state, fixed, a):
-        sur, aux, g = gradient(u, fixed, a)  # ascent: minimise -surrogate
+    @jax.jit
+    def update(u, state, g):  # ascent: minimise -surrogate; projected onto the box
         g = jax.tree_util.tree_map(lambda x: jnp.where(jnp.isfinite(x), -x, 0.0), g)
         upd, state = opt.update(g, state, u)
         u = jax.tree_util.tree_map(lambda x: jnp.clip(x, -1.0, 1.0), optax.apply_updates(u, upd))
-        return u, state, sur, aux
-
-    step = jax.jit(step)
+        return u, state
     timing = {"compile_s": 0.0}
 
     # 1. Random samples (the first `pool` are the search's pool), in batches of `starts`.
@@ -308,7 +324,7 @@ def search(scn: Scenario, spec: perturb.Spec, sc: SearchConfig = SearchConfig(),
 
     # 3. Projected gradient ascent, all starts in one batch.
     tc = time.perf_counter()
-    compiled_step = step.lower(u, state, fixed, arrays).compile()
+    gradient = gradient_program(scn, spec, sc, u, fixed, arrays)
     timing["compile_s"] += time.perf_counter() - tc
     if progress:
         print(f"compiled the gradient step ({S_} starts) in {time.perf_counter() - tc:.1f} s",
@@ -319,7 +335,8 @@ def search(scn: Scenario, spec: perturb.Spec, sc: SearchConfig = SearchConfig(),
     for it in range(sc.iterations + 1):
         points.append(jax.device_get(u))
         if it < sc.iterations:
-            u, state, sur, aux = compiled_step(u, state, fixed, arrays)
+            sur, aux, g = gradient(u, fixed, arrays)
+            u, state = update(u, state, g)
             hist["surrogate"].append(np.asarray(sur))
         else:  # the final points: forward only
             aux = compiled_fwd(jax.vmap(lambda u_: to_variates(u_, c, h))(u), fixed, arrays)

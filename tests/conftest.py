@@ -65,13 +65,17 @@ def rng():
 # second builder loads them from the compilation cache). The groups are handed out
 # heaviest first (the measured order of their compile and run time), so that the last
 # group to start is a short one.
-_HEAVY_FIRST = ("test_tune", "test_worstcase", "test_dgsm", "test_distributed", "test_baselines",
+_HEAVY_FIRST = ("test_tune", "test_worstcase", "test_distributed", "test_baselines",
                 "test_montecarlo", "test_dynamics_identities", "test_rollout", "test_controller")
 
 
 def _group(item) -> str:
+    # Modules that share compiled programs run on one worker: the README's Python API
+    # examples use test_tune's tuner programs, test_worstcase's search test_dgsm's gradient.
     if item.name == "test_readme_python_api_examples_run":
         return "test_tune"
+    if getattr(item, "module", None) is not None and item.module.__name__ == "test_dgsm":
+        return "test_worstcase"
     return item.module.__name__ if getattr(item, "module", None) else item.nodeid
 
 

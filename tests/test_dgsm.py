@@ -2,7 +2,8 @@
 
 Three programs, each compiled once for the module: the Monte Carlo batch (3 samples of
 a 50-step rollout, initial joint offsets and rates on), the reverse-mode gradient of
-RMS ||e_p|| at the same samples, and a forward batch for central differences."""
+RMS ||e_p|| at the same samples, shared with tests/test_worstcase.py, and a forward batch
+for central differences."""
 
 import json
 
@@ -24,10 +25,17 @@ def scn():
     return S.load(overrides=OVERRIDES)
 
 
+# tests/test_worstcase.py searches the same scenario and perturbation for the same metric
+# with N starts: it runs the same compiled gradient (worstcase.gradient_program; conftest
+# puts both modules on one test worker).
+SPEC = perturb.Spec(uncertainty=0.2, q0=perturb.Dist("uniform", 0.02),
+                    qd0=perturb.Dist("uniform", 0.1))
+METRIC = "e_p_rms"  # smooth: its gradient is the derivative central differences see
+
+
 @pytest.fixture(scope="module")
 def spec():
-    return perturb.Spec(uncertainty=0.2, q0=perturb.Dist("uniform", 0.02),
-                        qd0=perturb.Dist("uniform", 0.1))
+    return SPEC
 
 
 @pytest.fixture(scope="module")
@@ -39,7 +47,7 @@ def mc(scn, spec, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def grads(scn, spec):
-    return dgsm.gradients(scn, spec, SEED, N, "e_p_rms", batch=N)
+    return dgsm.gradients(scn, spec, SEED, N, METRIC, batch=N)
 
 
 def test_gradients_equal_central_differences(scn, spec, grads):
@@ -47,7 +55,7 @@ def test_gradients_equal_central_differences(scn, spec, grads):
     that is not flat (plant, disturbance and initial state)."""
     n_dist = scn.disturbance.amplitude.shape[1]
     c, h = worstcase.box(spec, scn.model, n_dist)
-    sc = worstcase.SearchConfig(metric="e_p_rms", starts=1, corners=0, pool=1)
+    sc = worstcase.SearchConfig(metric=METRIC, starts=1, corners=0, pool=1)
     f, _ = worstcase.evaluate_function(scn, spec, sc)
     v, fixed = worstcase.split(perturb.sample_variates(spec, SEED, 0, scn.model, n_dist))
     u0 = worstcase.to_box(v, c, h)
@@ -99,7 +107,7 @@ def test_ranking_and_report_entries(scn, spec, grads, mc):
     assert s["figures"]["gradient_sensitivity"] == "gradient_sensitivity.png"
     assert (out / "gradient_sensitivity.png").is_file()
     md = (out / "report.md").read_text()
-    assert "Sensitivity by gradients (d e_p_rms / d u over 3 of 3 samples)" in md
+    assert f"Sensitivity by gradients (d {METRIC} / d u over 3 of 3 samples)" in md
     assert f"| 1 | {names[0]} |" in md
 
 

@@ -111,6 +111,52 @@ def test_gradient_vs_horizon_matches_finite_differences(setup):
     assert len(d["horizon_s"]) == scn.rollout.n_trace and d["horizon_s"][-1] <= 0.1 + 1e-12
 
 
+def test_batch_split_over_two_devices_gives_the_same_loss_and_gradient(setup, reverse_grad):
+    """The tuner's programs split the batch over the host devices (``tune.batch_mesh``):
+    on two forced host devices the reverse-mode program gives the one-device loss, per
+    sample costs and gradient (the gains' cotangents summed over the devices)."""
+    import json
+    import os
+    import subprocess
+    import sys
+    import textwrap
+
+    code = textwrap.dedent(f"""
+        import dataclasses, json
+        import jax
+        jax.config.update("jax_enable_x64", True)
+        import numpy as np
+        from jaxrobust import perturb, tune, scenario as S
+        assert len(jax.local_devices()) == 2, jax.local_devices()
+        scn = S.load(overrides={OVERRIDES!r})
+        batch = tune.make_batch(scn, perturb.Spec(uncertainty=0.2), 0, 2)
+        assert tune.batch_mesh(2).devices.size == 2 and tune.batch_mesh(3) is None
+        cfg = dataclasses.replace(scn.rollout, traces="none", checkpoint=True)
+        prog = tune.program("reverse", scn, tune.Objective(), cfg, batch)
+        (v, (J, _, status)), g = prog(tune.from_gains(scn.gains), scn.gains,
+                                      tune.masks(scn.gains), batch)
+        print(json.dumps(dict(loss=float(v), J=np.asarray(J).tolist(),
+                              status=np.asarray(status).tolist(),
+                              grad={{k: np.asarray(getattr(g, k)).tolist()
+                                     for k in tune.FIELDS}})))
+    """)
+    env = dict(os.environ, XLA_FLAGS=os.environ.get("XLA_FLAGS", "")
+               + " --xla_force_host_platform_device_count=2")
+    proc = subprocess.run([sys.executable, "-c", code], check=True, env=env, timeout=900,
+                          capture_output=True, text=True)
+    two = json.loads(proc.stdout.strip().splitlines()[-1])
+    (v, (J, _, status)), g = reverse_grad
+    # Another program (per-device batch 1), which XLA may round otherwise at the tests' -O0
+    # (seen: 3e-16 at batch 4; the Monte Carlo's two-device rollouts differ by up to 4e-10).
+    assert two["loss"] == pytest.approx(float(v), rel=1e-8)
+    np.testing.assert_allclose(two["J"], np.asarray(J), rtol=1e-8)
+    np.testing.assert_array_equal(two["status"], np.asarray(status))
+    for k in tune.FIELDS:
+        np.testing.assert_allclose(np.asarray(two["grad"][k]), np.asarray(getattr(g, k)),
+                                   rtol=1e-7, atol=1e-12 * float(jnp.max(jnp.abs(g.K_p))),
+                                   err_msg=k)
+
+
 def test_tuner_lowers_validation_loss_and_keeps_frozen(setup):
     scn, spec, _, _, batch = setup
     # The tuner runs the shared programs: those of the gradient tests (the same scenario,
@@ -171,5 +217,6 @@ def test_random_search_baseline_and_evaluate_run(setup):
     assert len(hist) == 3 and all(b <= a for a, b in zip(hist, hist[1:], strict=False))
     ev = tune.evaluate(scn, spec, gains, 2, 2)
     # Other gains, everything frozen: the same loss program (base and mask are arguments).
-    assert sum(k[0] == "loss" and k[1] == id(scn) for k in tune._PROGRAMS) == 1
+    key = S.content_key(scn)
+    assert sum(k[0] == "loss" and k[1] == key for k in tune._PROGRAMS) == 1
     assert np.isfinite(ev["loss"]) and ev["stopped"] == 0 and ev["dt_times_rate"] > 0

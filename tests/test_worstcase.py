@@ -1,6 +1,8 @@
 """Worst-case search: the box, the projected ascent beating its starts, outputs, CLI errors.
 
-One tiny search (3 starts x 3 iterations of a 50-step rollout) compiled once for the module."""
+One tiny search (3 starts x 3 iterations of a 50-step rollout) compiled once for the module;
+its gradient program is tests/test_dgsm.py's (the same scenario, perturbation, metric and
+batch), compiled once for both."""
 
 import json
 
@@ -25,10 +27,11 @@ def spec():
 
 
 @pytest.fixture(scope="module")
-def result(scn, spec):
-    sc = worstcase.SearchConfig(metric="assumption_ratio_max", starts=3, corners=1, pool=4,
-                                iterations=3, lr=0.2)
-    return worstcase.search(scn, spec, sc, progress=False)
+def result(scn):
+    from test_dgsm import METRIC, SPEC, N
+    sc = worstcase.SearchConfig(metric=METRIC, starts=N, corners=1, pool=4, iterations=3,
+                                lr=0.2)
+    return worstcase.search(scn, SPEC, sc, progress=False)
 
 
 def test_box_is_the_monte_carlo_spec(scn, spec):
@@ -58,7 +61,9 @@ def test_search_increases_the_metric_over_its_starts(result):
     assert np.all(np.isfinite(score))  # none stopped on this tiny horizon
     best = result["best"]
     assert best["score"] == np.max(score) and best["iteration"] > 0
-    assert best["score"] > 1.05 * np.max(score[0])
+    # RMS ||e_p|| over 50 ms moves little over the box (seen: +0.41 % in 3 steps); a
+    # smooth metric, so any rise past round-off is the ascent's.
+    assert best["score"] > 1.002 * np.max(score[0])
     # Each start rose (Adam on the surrogate, judged on the true metric).
     assert np.all(np.max(score[1:], axis=0) > score[0])
     # The box is respected.
@@ -71,15 +76,17 @@ def test_search_increases_the_metric_over_its_starts(result):
     assert result["random"]["n"] == result["rollouts"] == 4 + 3 * 4
 
 
-def test_outputs(result, scn, spec, tmp_path):
-    s = report.write_worstcase(tmp_path, result, scn, spec)
+def test_outputs(result, scn, tmp_path):
+    from test_dgsm import SPEC
+    s = report.write_worstcase(tmp_path, result, scn, SPEC)
     for f in ("summary.json", "worst_variates.npz", "worst_plant.json", "history.npz",
               "worstcase_history.png", "worst_traces.png"):
         assert (tmp_path / f).is_file(), f
     j = json.loads((tmp_path / "summary.json").read_text())
     assert j["rollouts"] == j["random"]["n"] and j["search_max"] == s["search_max"]
-    assert j["reference"]["value"] == 1.0 and "search_beats_random" in j
-    assert j["theorem"]["bound_at_Ts"] > 0
+    assert j["theorem"]["bound_at_Ts"] > 0 and "search_beats_random" in j
+    assert j["reference"]["value"] == j["theorem"]["bound_at_Ts"]  # e_p_rms: Theorem 1's bound
+    assert worstcase.reference("assumption_ratio_max", result["best"], scn)["value"] == 1.0
     v = np.load(tmp_path / "worst_variates.npz")
     assert v["v_mass"].shape == (6,) and v["u_mass"].shape == (6,)
 
