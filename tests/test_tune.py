@@ -36,6 +36,45 @@ def reverse_grad(setup):
     return _program("reverse", scn, batch)(tune.from_gains(scn.gains), scn.gains, mask, batch)
 
 
+@pytest.fixture(scope="module", autouse=True)
+def two_devices():
+    """The tuner's reverse-mode program at the module's scenario and batch on two forced
+    host devices, in a subprocess started with the module (it compiles while the tests
+    below run): its loss, per-sample costs, status and gradient as JSON on stdout."""
+    import os
+    import subprocess
+    import sys
+    import textwrap
+
+    code = textwrap.dedent(f"""
+        import dataclasses, json
+        import jax
+        jax.config.update("jax_enable_x64", True)
+        import numpy as np
+        from jaxrobust import perturb, tune, scenario as S
+        assert len(jax.local_devices()) == 2, jax.local_devices()
+        scn = S.load(overrides={OVERRIDES!r})
+        batch = tune.make_batch(scn, perturb.Spec(uncertainty=0.2), 0, 2)
+        assert tune.batch_mesh(2).devices.size == 2 and tune.batch_mesh(3) is None
+        cfg = dataclasses.replace(scn.rollout, traces="none", checkpoint=True)
+        prog = tune.program("reverse", scn, tune.Objective(), cfg, batch)
+        (v, (J, _, status)), g = prog(tune.from_gains(scn.gains), scn.gains,
+                                      tune.masks(scn.gains), batch)
+        print(json.dumps(dict(loss=float(v), J=np.asarray(J).tolist(),
+                              status=np.asarray(status).tolist(),
+                              grad={{k: np.asarray(getattr(g, k)).tolist()
+                                     for k in tune.FIELDS}})))
+    """)
+    env = dict(os.environ, XLA_FLAGS=os.environ.get("XLA_FLAGS", "")
+               + " --xla_force_host_platform_device_count=2")
+    proc = subprocess.Popen([sys.executable, "-c", code], env=env, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    yield proc
+    if proc.poll() is None:
+        proc.kill()
+        proc.communicate()
+
+
 @pytest.fixture(scope="module")
 def setup():
     scn = S.load(overrides=OVERRIDES)
@@ -111,40 +150,15 @@ def test_gradient_vs_horizon_matches_finite_differences(setup):
     assert len(d["horizon_s"]) == scn.rollout.n_trace and d["horizon_s"][-1] <= 0.1 + 1e-12
 
 
-def test_batch_split_over_two_devices_gives_the_same_loss_and_gradient(setup, reverse_grad):
+def test_batch_split_over_two_devices_gives_the_same_loss_and_gradient(two_devices,
+                                                                      reverse_grad):
     """The tuner's programs split the batch over the host devices (``tune.batch_mesh``):
     on two forced host devices the reverse-mode program gives the one-device loss, per
     sample costs and gradient (the gains' cotangents summed over the devices)."""
     import json
-    import os
-    import subprocess
-    import sys
-    import textwrap
-
-    code = textwrap.dedent(f"""
-        import dataclasses, json
-        import jax
-        jax.config.update("jax_enable_x64", True)
-        import numpy as np
-        from jaxrobust import perturb, tune, scenario as S
-        assert len(jax.local_devices()) == 2, jax.local_devices()
-        scn = S.load(overrides={OVERRIDES!r})
-        batch = tune.make_batch(scn, perturb.Spec(uncertainty=0.2), 0, 2)
-        assert tune.batch_mesh(2).devices.size == 2 and tune.batch_mesh(3) is None
-        cfg = dataclasses.replace(scn.rollout, traces="none", checkpoint=True)
-        prog = tune.program("reverse", scn, tune.Objective(), cfg, batch)
-        (v, (J, _, status)), g = prog(tune.from_gains(scn.gains), scn.gains,
-                                      tune.masks(scn.gains), batch)
-        print(json.dumps(dict(loss=float(v), J=np.asarray(J).tolist(),
-                              status=np.asarray(status).tolist(),
-                              grad={{k: np.asarray(getattr(g, k)).tolist()
-                                     for k in tune.FIELDS}})))
-    """)
-    env = dict(os.environ, XLA_FLAGS=os.environ.get("XLA_FLAGS", "")
-               + " --xla_force_host_platform_device_count=2")
-    proc = subprocess.run([sys.executable, "-c", code], check=True, env=env, timeout=900,
-                          capture_output=True, text=True)
-    two = json.loads(proc.stdout.strip().splitlines()[-1])
+    out, err = two_devices.communicate(timeout=900)
+    assert two_devices.returncode == 0, err[-3000:]
+    two = json.loads(out.strip().splitlines()[-1])
     (v, (J, _, status)), g = reverse_grad
     # Another program (per-device batch 1), which XLA may round otherwise at the tests' -O0
     # (seen: 3e-16 at batch 4; the Monte Carlo's two-device rollouts differ by up to 4e-10).
