@@ -32,7 +32,8 @@ The paper tuned (51) by hand. :func:`tune` makes that a repeatable optimisation:
   control rate (:class:`Objective`).
 * Gradients: reverse mode through the ``lax.scan`` rollout with the RK4 step under
   ``jax.checkpoint`` (``RolloutConfig(checkpoint=True)``) so memory stays bounded,
-  ``optax.adam`` with a cosine-decay schedule and global-norm clipping. Each batch is
+  ``optax.adam`` with a short linear warm-up and a cosine decay (:func:`schedule`) and
+  global-norm clipping. Each batch is
   split over the local devices (:func:`batch_mesh`; the ``jaxrobust`` commands create
   one XLA host device per core, :mod:`jaxrobust.xla_setup`), as the Monte Carlo splits
   its chunks. Early stopping on the validation batch; the final report is on the
@@ -465,7 +466,7 @@ def tune(scn: Scenario, spec: perturb.Spec, *, iterations: int = 20, batch: int 
     train = make_batch(scn, spec, seed, batch)
     val = make_batch(scn, spec, seed + 1, val_batch or batch)
     _check_gradient_mode(gradient)  # before program(), whose kinds include "loss"
-    sched = optax.cosine_decay_schedule(lr, iterations, alpha=0.1)
+    sched = schedule(lr, iterations)
     opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(sched))
     p = from_gains(base)
     state = opt.init(p)
@@ -516,6 +517,22 @@ def tune(scn: Scenario, spec: perturb.Spec, *, iterations: int = 20, batch: int 
     return TuneResult(to_gains(best[1], base, mask), hist,
                       {"compile_s": compile_s, "run_s": run_s,
                        "iterations_run": len(hist["train"])})
+
+
+WARMUP = 0.15  # the fraction of the iterations over which the learning rate ramps up
+
+
+def schedule(lr: float, iterations: int):
+    """The learning rate per iteration: a linear ramp from ``lr / 4`` to ``lr`` over the
+    first ``WARMUP`` of the iterations, then a cosine decay to ``lr / 10``. Without the
+    ramp, Adam's first steps (``lr`` in every log-gain at once) overshot: the validation
+    loss went 0.157 -> 38 -> 8.7 before it fell (``benchmarks/RESULTS.md``, session 7)."""
+    w = int(round(WARMUP * iterations))
+    if w < 1:
+        return optax.cosine_decay_schedule(lr, iterations, alpha=0.1)
+    return optax.join_schedules(
+        [optax.linear_schedule(lr / 4, lr, w),
+         optax.cosine_decay_schedule(lr, max(1, iterations - w), alpha=0.1)], [w])
 
 
 def _bar(total, enabled):
