@@ -153,8 +153,9 @@ def build_parser() -> argparse.ArgumentParser:
     _common(s, "runs/tune", duration=(TUNE_DURATION, "each training rollout's, not the "
                                                     "scenario's"))
     s.add_argument("--iterations", type=int, default=20,
-                   help="Adam iterations (default 20: with the default --lr 0.2, 18.7x lower "
-                        "held-out tracking cost than the gains (51), benchmarks/RESULTS.md)")
+                   help="Adam iterations (default 20: with the default --lr 0.2, 26.5x lower "
+                        "held-out tracking cost than the gains (51) in 11 min on 2 cores, "
+                        "benchmarks/RESULTS.md)")
     s.add_argument("--batch", type=int, default=16)
     s.add_argument("--uncertainty", type=float, default=0.2)
     s.add_argument("--seed", type=int, default=0)
