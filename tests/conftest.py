@@ -61,8 +61,9 @@ def rng():
 
 # The suite runs on two pytest-xdist workers (pyproject's addopts). Each module is one
 # xdist group, so its module-scoped programs compile once, in one worker; the README's
-# Python API test joins test_tune's group, whose tuner programs it compiles too (the
-# second builder loads them from the compilation cache). The groups are handed out
+# Python API test joins test_tune's group, whose tuner programs it uses (tune.program keys
+# them by scenario content, so whichever runs first builds them), and test_dgsm joins
+# test_worstcase's, whose box gradient it shares. The groups are handed out
 # heaviest first (the measured order of their compile and run time), so that the last
 # group to start is a short one.
 _HEAVY_FIRST = ("test_tune", "test_worstcase", "test_distributed", "test_baselines",

@@ -53,8 +53,9 @@ def test_readme_python_api_examples_run(tmp_path, monkeypatch):
     ns: dict = {}
     for i, code in enumerate(blocks):
         exec(compile(code, f"README.md Python API example {i + 1}", "exec"), ns)
-    # The examples' scenario is tests/test_tune.py's, so that the tuner's programs compiled
-    # by one are loaded by the other from the session's compilation cache (suite time).
+    # The examples' scenario is tests/test_tune.py's, so that the tuner's programs are built
+    # once for both: tune.program keys them by scenario content, and conftest runs this test
+    # on test_tune's worker (suite time).
     from test_tune import OVERRIDES
     assert {"simulation": ns["sim"], "initial": ns["init"]} == OVERRIDES
     run = ns["run"]

@@ -36,11 +36,18 @@ def reverse_grad(setup):
     return _program("reverse", scn, batch)(tune.from_gains(scn.gains), scn.gains, mask, batch)
 
 
+TWO_DEVICE_TEST = "test_batch_split_over_two_devices_gives_the_same_loss_and_gradient"
+
+
 @pytest.fixture(scope="module", autouse=True)
-def two_devices():
+def two_devices(request):
     """The tuner's reverse-mode program at the module's scenario and batch on two forced
     host devices, in a subprocess started with the module (it compiles while the tests
-    below run): its loss, per-sample costs, status and gradient as JSON on stdout."""
+    below run): its loss, per-sample costs, status and gradient as JSON on stdout. None
+    when the test that reads it is not in the session (``-k``, a single test)."""
+    if not any(item.name == TWO_DEVICE_TEST for item in request.session.items):
+        yield None
+        return
     import os
     import subprocess
     import sys
