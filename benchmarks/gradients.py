@@ -5,12 +5,13 @@ torque + limit cost of a batch of perturbed PUMA rollouts, paper scenario, 20 %
 uncertainty, gains (51) in log space; the batch split over the local devices as
 ``jaxrobust tune`` splits it). For each horizon: the forward loss (``"loss"``) and its
 reverse-mode gradient (``"reverse"``) with the RK4 step under ``jax.checkpoint`` (as the
-tuner runs it) and, with ``--no-checkpoint-too``, without. Unless ``--no-forward``, also
-the forward-mode gradient (``"forward"``: one ``jvp`` per tuned log-gain, one after
-another). Each program is built first (tracing, lowering and compiling, timed together),
-then run best of ``--repeats`` with ``block_until_ready``. Memory is XLA's own estimate of
-the program's temporaries (``memory_analysis().temp_size_in_bytes``), not RSS. Devices:
-one per core, as the commands start XLA (``--devices`` to choose).
+tuner runs it) and, with ``--no-checkpoint-too``, without. (Forward-mode sensitivities,
+one ``jvp`` per tuned log-gain, cost 16x a forward pass against reverse mode's 6.3x in
+session 3; the tuner no longer offers them.) Each program is built first (tracing,
+lowering and compiling, timed together), then run best of ``--repeats`` with
+``block_until_ready``. Memory is XLA's own estimate of the program's temporaries
+(``memory_analysis().temp_size_in_bytes``), not RSS. Devices: one per core, as the
+commands start XLA (``--devices`` to choose).
 
     python benchmarks/gradients.py                                  # batch 8, 0.25/0.5/1 s
     python benchmarks/gradients.py --batch 64 --horizons 2,10,20    # the issue's sizes (slow)
@@ -43,10 +44,10 @@ def _time(f, *args, repeats):
     return best, out
 
 
-def _program(kind, scn, cfg, batch, mask):
+def _program(kind, scn, cfg, batch):
     """The tuner's program of ``kind``, built (traced, lowered, compiled) and timed."""
     t0 = time.perf_counter()
-    prog = tune.program(kind, scn, tune.Objective(), cfg, batch, mask)
+    prog = tune.program(kind, scn, tune.Objective(), cfg, batch)
     build = time.perf_counter() - t0
     mem = getattr(prog, "compiled", prog).memory_analysis()
     temp = getattr(mem, "temp_size_in_bytes", float("nan")) if mem is not None else float("nan")
@@ -64,16 +65,15 @@ def measure(horizon, batch, dt, repeats, variants):
     devices = 1 if devices is None else int(devices.devices.size)
     rows = []
     cfg = dataclasses.replace(scn.rollout, traces="none")
-    fwd, build, temp = _program("loss", scn, cfg, b, mask)
+    fwd, build, temp = _program("loss", scn, cfg, b)
     t_fwd, (value, _) = _time(fwd, *args, repeats=repeats)
     rows.append({"horizon_s": horizon, "batch": batch, "devices": devices, "program": "forward",
                  "build_s": build, "run_s": t_fwd, "temp_MB": temp / 2**20,
                  "loss": float(value)})
-    names = {("reverse", True): "grad, checkpoint", ("reverse", False): "grad, no checkpoint",
-             ("forward", False): "grad, forward mode"}
+    names = {("reverse", True): "grad, checkpoint", ("reverse", False): "grad, no checkpoint"}
     for mode, ckpt in variants:
         cfg = dataclasses.replace(scn.rollout, traces="none", checkpoint=ckpt)
-        g, build, temp = _program(mode, scn, cfg, b, mask)
+        g, build, temp = _program(mode, scn, cfg, b)
         t_g, ((val, _), gr) = _time(g, *args, repeats=repeats)
         rows.append({"horizon_s": horizon, "batch": batch, "devices": devices,
                      "program": names[mode, ckpt], "build_s": build, "run_s": t_g,
@@ -93,8 +93,6 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--no-checkpoint-too", action="store_true",
                     help="also the gradient without jax.checkpoint (memory grows with T)")
-    ap.add_argument("--no-forward", action="store_true",
-                    help="skip the forward-mode gradient (tune.value_and_grad(mode='forward'))")
     ap.add_argument("--devices", type=int, help="XLA host devices (default: one per core)")
     ap.add_argument("--out", default="benchmarks/results/gradients.json")
     args = ap.parse_args()
@@ -104,8 +102,6 @@ def main() -> None:
     variants = [("reverse", True)]
     if args.no_checkpoint_too:
         variants.append(("reverse", False))
-    if not args.no_forward:
-        variants.append(("forward", False))
     rows = []
     for h in (float(x) for x in args.horizons.split(",")):
         rows += measure(h, args.batch, args.dt, args.repeats, variants)

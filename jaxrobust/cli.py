@@ -162,9 +162,6 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--lr", type=float, default=0.2,
                    help="Adam learning rate in log-gain space (default 0.2; Adam moves each "
                         "log-gain by about lr per iteration, so iterations x lr bounds the change)")
-    s.add_argument("--gradient", choices=("reverse", "forward"), default="reverse",
-                   help="reverse mode with jax.checkpoint (default) or forward-mode "
-                        "sensitivities (constant memory; slower here, see benchmarks/RESULTS.md)")
     s.add_argument("--control-rate", type=float,
                    help="a sampled servo's rate, Hz: the tuned gains must keep its "
                         "zero-order-hold loop stable (period x the robust term's rate < 1.8; "
@@ -579,8 +576,7 @@ def cmd_tune(args) -> int:
     conf = _resolve(args)
     test_size = max(args.batch, 16)
     check_memory(args, conf, traces="none", trace_every=conf["simulation"]["trace_every"],
-                 batch=args.batch, what=f"a training batch of {args.batch}",
-                 reverse=args.gradient == "reverse")
+                 batch=args.batch, what=f"a training batch of {args.batch}", reverse=True)
     _mc_memory(args, conf, test_size, test_size)
     scn = _build(args, conf)
     spec = _spec(scn, args.uncertainty)
@@ -590,7 +586,7 @@ def cmd_tune(args) -> int:
     t0 = time.perf_counter()
     obj = tune.Objective(control_rate=args.control_rate)
     res = tune.tune(scn, spec, iterations=args.iterations, batch=args.batch, seed=args.seed,
-                    lr=args.lr, gradient=args.gradient, obj=obj,
+                    lr=args.lr, obj=obj,
                     progress=not args.no_progress)
     wall = time.perf_counter() - t0
     print(f"gradient-free baseline: random search at the same {res.history['rollouts']} "

@@ -178,6 +178,22 @@ def stiffness_penalty(gains: ctl.Gains, lam_min, dt, obj: Objective):
     return pen
 
 
+def over_samples(fn, mesh=None):
+    """``fn(gains, *sample_args)`` mapped over the leading (sample) axis of every argument
+    but the first, which all samples share: ``jax.vmap``, and with a :func:`batch_mesh`,
+    the samples split over its ``"samples"`` devices by ``jax.shard_map``, ``gains``
+    replicated, so that reverse mode sums its cotangents over the devices."""
+    def mapped(gains, *args):
+        f = jax.vmap(fn, in_axes=(None,) + (0,) * len(args))
+        if mesh is None:
+            return f(gains, *args)
+        from jax.sharding import PartitionSpec
+        split, whole = PartitionSpec("samples"), PartitionSpec()
+        return jax.shard_map(f, mesh=mesh, in_specs=(whole,) + (split,) * len(args),
+                             out_specs=split, check_vma=False)(gains, *args)
+    return mapped
+
+
 def loss_function(scn: Scenario, base: ctl.Gains, mask: Params, obj: Objective,
                   cfg: ro.RolloutConfig, mesh=None):
     """``loss(params, batch) -> (loss, (J (B,), metrics, status))``. ``mesh``: a
@@ -201,12 +217,7 @@ def loss_function(scn: Scenario, base: ctl.Gains, mask: Params, obj: Objective,
     with jax.ensure_compile_time_eval():  # a constant, also when built inside a jit
         lam_min = min_inertia(scn)
 
-    samples = jax.vmap(per_sample, in_axes=(None, 0, 0, 0, 0))
-    if mesh is not None:
-        from jax.sharding import PartitionSpec
-        split, whole = PartitionSpec("samples"), PartitionSpec()
-        samples = jax.shard_map(samples, mesh=mesh, in_specs=(whole, split, split, split, split),
-                                out_specs=split, check_vma=False)
+    samples = over_samples(per_sample, mesh)
 
     def loss(p: Params, batch: Batch):
         gains = to_gains(p, base, mask)
@@ -220,64 +231,45 @@ def loss_function(scn: Scenario, base: ctl.Gains, mask: Params, obj: Objective,
     return loss
 
 
-GRADIENT_MODES = ("forward", "reverse")
-
-
-def _check_gradient_mode(mode: str) -> None:
-    if mode not in GRADIENT_MODES:
-        raise ConfigError(f"gradient mode {mode!r} is not allowed; expected one of "
-                          f"{GRADIENT_MODES}")
-
-
-def value_and_grad(loss, mask: Params, mode: str = "reverse"):
+def value_and_grad(loss, mask: Params):
     """``(p, batch) -> ((loss, aux), grad)`` of ``loss`` w.r.t. the tuned entries of ``p``
-    (frozen entries get exactly 0).
+    (frozen entries get exactly 0): ``jax.value_and_grad``, reverse mode through the
+    ``lax.scan`` (the RK4 step under ``jax.checkpoint`` when the rollout config says so).
 
-    ``"forward"``: forward-mode sensitivities, one ``jvp`` per tuned parameter, run one
-    after another (:func:`forward_jacobian`). Nothing is stored for a backward pass, so
-    memory does not grow with the horizon.
-    ``"reverse"``: ``jax.value_and_grad`` (reverse mode through the ``lax.scan``; the RK4
-    step is under ``jax.checkpoint`` when the rollout config says so).
+    Reverse mode is the tuner's one gradient: forward-mode sensitivities of the same loss
+    (one ``jvp`` per tuned entry) cost 16x a forward pass against 6.3x (session 3, batch
+    8, ``benchmarks/RESULTS.md``). Forward mode stays where it pays:
+    :func:`gradient_vs_horizon`, whose one pass gives the derivative at every horizon.
     """
-    _check_gradient_mode(mode)
-    if mode == "reverse":
-        def vg(p, batch):
-            out, g = jax.value_and_grad(loss, has_aux=True)(p, batch)
-            return out, jax.tree_util.tree_map(lambda a, m: a * m, g, mask)
-        return vg
-
     def vg(p, batch):
-        value, jac, aux = forward_jacobian(lambda p_: loss(p_, batch), p, mask)
-        return (value, aux), jac
-
+        out, g = jax.value_and_grad(loss, has_aux=True)(p, batch)
+        return out, jax.tree_util.tree_map(lambda a, m: a * m, g, mask)
     return vg
 
 
-PROGRAM_KINDS = ("loss", "reverse", "forward")
+PROGRAM_KINDS = ("loss", "reverse")
 _PROGRAMS: dict = {}
 
 
-def program(kind: str, scn: Scenario, obj: Objective, cfg: ro.RolloutConfig, batch: Batch,
-            mask: Params | None = None):
+def program(kind: str, scn: Scenario, obj: Objective, cfg: ro.RolloutConfig, batch: Batch):
     """A compiled tuning program, built once per (kind, scenario, objective, rollout
     config, batch size) and shared by :func:`tune`, :func:`random_search`,
     :func:`evaluate` and the tests:
 
     * ``"loss"``: ``f(p, base, mask, batch) -> (loss, (J, metrics, status))``;
     * ``"reverse"``: ``f(p, base, mask, batch) -> ((loss, aux), grad)`` by reverse mode
-      (the RK4 step checkpointed if ``cfg.checkpoint``);
-    * ``"forward"``: the same by forward mode. Its tangent basis is the tuned entries of
-      ``mask``, so ``mask`` is fixed in the program (and part of the key); elsewhere the
-      base gains and the mask are arguments: evaluating other gains, or freezing other
-      parameters, reuses the program.
+      (the RK4 step checkpointed if ``cfg.checkpoint``).
+
+    The base gains and the mask are arguments: evaluating other gains, or freezing other
+    parameters, reuses the program.
 
     The batch is split over :func:`batch_mesh` ``(batch size)``'s devices.
     """
-    return programs([(kind, scn, obj, cfg, batch, mask)])[0]
+    return programs([(kind, scn, obj, cfg, batch)])[0]
 
 
 def programs(requests) -> list:
-    """:func:`program` for each ``(kind, scn, obj, cfg, batch, mask)`` of ``requests``;
+    """:func:`program` for each ``(kind, scn, obj, cfg, batch)`` of ``requests``;
     those not built yet are traced one after another and compiled at the same time, one
     thread each (XLA compiles a program on one core: the tuner's gradient and validation
     programs then take the longer one's time, not the sum)."""
@@ -285,20 +277,18 @@ def programs(requests) -> list:
 
     keys, todo = [], {}
     with ThreadPoolExecutor(max(1, len(requests))) as pool:
-        for kind, scn, obj, cfg, batch, mask in requests:
+        for kind, scn, obj, cfg, batch in requests:
             if kind not in PROGRAM_KINDS:
                 raise ConfigError(f"program kind {kind!r} is not allowed; expected one of "
                                   f"{PROGRAM_KINDS}")
             if kind == "loss":
                 cfg = dataclasses.replace(cfg, checkpoint=False)  # no backward pass to bound
             size = int(np.shape(batch.keys)[0])
-            fixed = None if kind != "forward" else tuple(
-                tuple(np.ravel(np.asarray(m)).tolist()) for m in mask)
             mesh = batch_mesh(size)
-            key = (kind, content_key(scn), obj, cfg, size, fixed, mesh)
+            key = (kind, content_key(scn), obj, cfg, size, mesh)
             keys.append(key)
             if key not in _PROGRAMS and key not in todo:
-                lowered, wrap = _lower(kind, scn, obj, cfg, batch, mask, mesh)
+                lowered, wrap = _lower(kind, scn, obj, cfg, batch, mesh)
                 # compiles while the next request is traced
                 todo[key] = (pool.submit(lowered.compile), wrap)
         for key, (fut, wrap) in todo.items():
@@ -306,23 +296,17 @@ def programs(requests) -> list:
     return [_PROGRAMS[k] for k in keys]
 
 
-def _lower(kind, scn, obj, cfg, batch, mask, mesh):
+def _lower(kind, scn, obj, cfg, batch, mesh):
     """``(lowered, wrap)``: the program of :func:`programs`, lowered, and what makes the
     callable from its compiled form."""
-    if kind == "forward":
+    if kind == "reverse":
         def f(p, base, mask_, b):
-            loss = loss_function(scn, base, mask, obj, cfg, mesh)
-            return value_and_grad(loss, mask, "forward")(p, b)
-    elif kind == "reverse":
-        def f(p, base, mask_, b):
-            return value_and_grad(loss_function(scn, base, mask_, obj, cfg, mesh), mask_,
-                                  "reverse")(p, b)
+            return value_and_grad(loss_function(scn, base, mask_, obj, cfg, mesh), mask_)(p, b)
     else:
         def f(p, base, mask_, b):
             return loss_function(scn, base, mask_, obj, cfg, mesh)(p, b)
 
-    example_mask = masks(scn.gains) if mask is None else mask
-    args = (from_gains(scn.gains), scn.gains, example_mask, batch)
+    args = (from_gains(scn.gains), scn.gains, masks(scn.gains), batch)
     if mesh is None:
         return jax.jit(f).lower(*args), lambda compiled: compiled
     from jax.sharding import NamedSharding, PartitionSpec
@@ -453,26 +437,24 @@ class TuneResult(NamedTuple):
 def tune(scn: Scenario, spec: perturb.Spec, *, iterations: int = 20, batch: int = 16,
          val_batch: int | None = None, seed: int = 0, lr: float = 0.2,
          freeze=DEFAULT_FROZEN, obj: Objective = Objective(), patience: int = 10,
-         gradient: str = "reverse", progress: bool = True) -> TuneResult:
+         progress: bool = True) -> TuneResult:
     """Adam on the log-gains over a training batch, early-stopped on a validation batch.
-    ``gradient``: ``"reverse"`` (default, as the CLI) or ``"forward"`` mode
-    (:func:`value_and_grad`). The gradient and the validation loss are the shared
-    :func:`program` s; the optimiser's update is a small program of its own."""
+    The reverse-mode gradient (:func:`value_and_grad`, the RK4 step checkpointed) and the
+    validation loss are the shared :func:`program` s; the optimiser's update is a small
+    program of its own."""
     if iterations < 1 or batch < 1:
         raise ConfigError("iterations and batch must be integers >= 1")
-    cfg = dataclasses.replace(scn.rollout, traces="none", checkpoint=gradient == "reverse")
+    cfg = dataclasses.replace(scn.rollout, traces="none", checkpoint=True)
     base = scn.gains
     mask = masks(base, freeze)
     train = make_batch(scn, spec, seed, batch)
     val = make_batch(scn, spec, seed + 1, val_batch or batch)
-    _check_gradient_mode(gradient)  # before program(), whose kinds include "loss"
     sched = schedule(lr, iterations)
     opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(sched))
     p = from_gains(base)
     state = opt.init(p)
     t0 = time.perf_counter()
-    vg, val_loss = programs([(gradient, scn, obj, cfg, train, mask),
-                             ("loss", scn, obj, cfg, val, None)])
+    vg, val_loss = programs([("reverse", scn, obj, cfg, train), ("loss", scn, obj, cfg, val)])
 
     @jax.jit
     def update(p, state, g):

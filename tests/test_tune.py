@@ -6,7 +6,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import assert_close
 
 from jaxrobust import perturb, report, stiffness, tune
 from jaxrobust import scenario as S
@@ -23,9 +22,9 @@ def _cfg(scn):
     return dataclasses.replace(scn.rollout, traces="none", checkpoint=True)
 
 
-def _program(kind, scn, batch, mask=None):
+def _program(kind, scn, batch):
     """The tuner's own shared program (:func:`jaxrobust.tune.program`)."""
-    return tune.program(kind, scn, tune.Objective(), _cfg(scn), batch, mask)
+    return tune.program(kind, scn, tune.Objective(), _cfg(scn), batch)
 
 
 @pytest.fixture(scope="module")
@@ -34,52 +33,6 @@ def reverse_grad(setup):
     reused by the tuner's own run below)."""
     scn, _, mask, _, batch = setup
     return _program("reverse", scn, batch)(tune.from_gains(scn.gains), scn.gains, mask, batch)
-
-
-TWO_DEVICE_TEST = "test_batch_split_over_two_devices_gives_the_same_loss_and_gradient"
-
-
-@pytest.fixture(scope="module", autouse=True)
-def two_devices(request):
-    """The tuner's reverse-mode program at the module's scenario and batch on two forced
-    host devices, in a subprocess started with the module (it compiles while the tests
-    below run): its loss, per-sample costs, status and gradient as JSON on stdout. None
-    when the test that reads it is not in the session (``-k``, a single test)."""
-    if not any(item.name == TWO_DEVICE_TEST for item in request.session.items):
-        yield None
-        return
-    import os
-    import subprocess
-    import sys
-    import textwrap
-
-    code = textwrap.dedent(f"""
-        import dataclasses, json
-        import jax
-        jax.config.update("jax_enable_x64", True)
-        import numpy as np
-        from jaxrobust import perturb, tune, scenario as S
-        assert len(jax.local_devices()) == 2, jax.local_devices()
-        scn = S.load(overrides={OVERRIDES!r})
-        batch = tune.make_batch(scn, perturb.Spec(uncertainty=0.2), 0, 2)
-        assert tune.batch_mesh(2).devices.size == 2 and tune.batch_mesh(3) is None
-        cfg = dataclasses.replace(scn.rollout, traces="none", checkpoint=True)
-        prog = tune.program("reverse", scn, tune.Objective(), cfg, batch)
-        (v, (J, _, status)), g = prog(tune.from_gains(scn.gains), scn.gains,
-                                      tune.masks(scn.gains), batch)
-        print(json.dumps(dict(loss=float(v), J=np.asarray(J).tolist(),
-                              status=np.asarray(status).tolist(),
-                              grad={{k: np.asarray(getattr(g, k)).tolist()
-                                     for k in tune.FIELDS}})))
-    """)
-    env = dict(os.environ, XLA_FLAGS=os.environ.get("XLA_FLAGS", "")
-               + " --xla_force_host_platform_device_count=2")
-    proc = subprocess.Popen([sys.executable, "-c", code], env=env, text=True,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    yield proc
-    if proc.poll() is None:
-        proc.kill()
-        proc.communicate()
 
 
 @pytest.fixture(scope="module")
@@ -125,57 +78,92 @@ def test_gradient_matches_central_finite_differences(setup, reverse_grad):
         assert ad == pytest.approx(fd, rel=2e-4, abs=1e-8 * max(1.0, abs(fd))), field
 
 
-def test_forward_mode_gradient_equals_reverse_mode(setup, reverse_grad):
-    scn, _, mask, loss, batch = setup
-    (v_f, _), g_f = _program("forward", scn, batch, mask)(
-        tune.from_gains(scn.gains), scn.gains, mask, batch)
-    (v_r, _), g_r = reverse_grad
-    assert float(v_f) == pytest.approx(float(v_r), rel=1e-13)
-    assert_close(g_f, g_r, tol=(1e-9, 1e-12))
-    assert float(jnp.abs(g_f.rho[1])) == 0.0 and float(jnp.abs(g_f.k)) == 0.0  # frozen
-    with pytest.raises(S.ConfigError, match="gradient mode"):
-        tune.value_and_grad(loss, mask, "central")
-
-
 def test_gradient_vs_horizon_matches_finite_differences(setup):
     # The diagnostic's forward-mode d J(h) / d log K_p1 at every horizon h against central
-    # differences of J(h) itself; at the end, J(T) is the integral part of the loss.
+    # differences of J(h) itself, which the same program returns at the shifted gains (one
+    # compile for all three). Only K_p is tuned here (3 tangents, not 14: the program runs
+    # one jvp per tuned entry, one after another).
     scn, spec, _, _, _ = setup
-    f, mask = tune.horizon_cost_function(scn, spec, size=1)
-    diag = tune.gradient_vs_horizon(scn, spec, {"paper": scn.gains}, size=1)
-    d = diag["paper"]
-    p = tune.from_gains(scn.gains)
-    J = jax.jit(lambda p_: f(p_)[0])
-    np.testing.assert_allclose(np.asarray(J(p)), d["cost"], rtol=1e-12)
+    freeze = ("K_o", "K_q", "rho", "eps", "k", "weights")
     h = 1e-5
-    e = jnp.zeros(3).at[0].set(h)
-    fd = (np.asarray(J(p._replace(K_p=p.K_p + e))) - np.asarray(J(p._replace(K_p=p.K_p - e))))
-    fd /= 2 * h
+    shifted = lambda s: dataclasses.replace(scn.gains, K_p=scn.gains.K_p.at[0].multiply(np.exp(s * h)))
+    diag = tune.gradient_vs_horizon(scn, spec, {"paper": scn.gains, "up": shifted(1),
+                                                "dn": shifted(-1)}, size=1, freeze=freeze)
+    d = diag["paper"]
+    fd = (np.asarray(diag["up"]["cost"]) - np.asarray(diag["dn"]["cost"])) / (2 * h)
     ad = np.asarray(d["grad"]["K_p"])[0]
     np.testing.assert_allclose(ad, fd, rtol=2e-4, atol=1e-8 * np.max(np.abs(fd)))
+    assert np.all(np.abs(fd[len(fd) // 2:]) > 0)
     assert np.all(np.asarray(d["grad_norm"]) >= np.abs(ad) * (1 - 1e-12))
+    for k in freeze:  # frozen entries: exactly 0 (no tangent)
+        assert not np.any(np.asarray(d["grad"][k])), k
     assert len(d["horizon_s"]) == scn.rollout.n_trace and d["horizon_s"][-1] <= 0.1 + 1e-12
 
 
-def test_batch_split_over_two_devices_gives_the_same_loss_and_gradient(two_devices,
-                                                                      reverse_grad):
-    """The tuner's programs split the batch over the host devices (``tune.batch_mesh``):
-    on two forced host devices the reverse-mode program gives the one-device loss, per
-    sample costs and gradient (the gains' cotangents summed over the devices)."""
+def test_batch_split_over_two_devices_gives_the_same_loss_and_gradient():
+    """The tuner's programs map their per-sample rollouts with ``tune.over_samples``, which
+    splits the batch over the host devices (``tune.batch_mesh``) with the gains replicated.
+    On two forced host devices (a subprocess) it gives the one-device loss, per-sample
+    values and status, and the gradient: the gains' cotangents summed over the devices.
+    Checked on a smooth per-sample cost of every gain field (the rollout inside the tuner's
+    loss is per sample, the same on any device, and is checked above)."""
     import json
-    out, err = two_devices.communicate(timeout=900)
-    assert two_devices.returncode == 0, err[-3000:]
-    two = json.loads(out.strip().splitlines()[-1])
-    (v, (J, _, status)), g = reverse_grad
-    # Another program (per-device batch 1), which XLA may round otherwise at the tests' -O0
-    # (seen: 3e-16 at batch 4; the Monte Carlo's two-device rollouts differ by up to 4e-10).
-    assert two["loss"] == pytest.approx(float(v), rel=1e-8)
-    np.testing.assert_allclose(two["J"], np.asarray(J), rtol=1e-8)
-    np.testing.assert_array_equal(two["status"], np.asarray(status))
+    import os
+    import subprocess
+    import sys
+    import textwrap
+
+    code = textwrap.dedent("""
+        import json
+        import jax
+        jax.config.update("jax_enable_x64", True)
+        import jax.numpy as jnp
+        import numpy as np
+        from jaxrobust import tune, scenario as S
+        assert len(jax.local_devices()) == 2, jax.local_devices()
+        mesh = tune.batch_mesh(4)
+        assert mesh.devices.size == 2 and tune.batch_mesh(3) is None
+        scn = S.load()
+        base, mask = scn.gains, tune.masks(scn.gains)
+        rng = np.random.default_rng(0)
+        x, y = jnp.asarray(rng.normal(size=(4, 6))), jnp.asarray(rng.normal(size=(4, 3)))
+        status = jnp.asarray([0, 2, 0, 5], jnp.int32)
+
+        def per_sample(g, x, y, s):  # every tuned field, nonlinear in the gains and the sample
+            c = (jnp.sum(g.K_p * y**2) + jnp.sum(jnp.log(g.K_o) * y) + jnp.sum(g.K_q * jnp.sin(x))
+                 + jnp.sum(g.rho * y) ** 2 + g.eps * jnp.sum(x**2))
+            return c, {"c2": c * c}, s
+
+        def loss(p, mesh):
+            J, aux, st = tune.over_samples(per_sample, mesh)(tune.to_gains(p, base, mask),
+                                                             x, y, status)
+            return jnp.mean(J) + 0.1 * jnp.max(aux["c2"]), (J, st)
+
+        out = {}
+        for name, m in (("one", None), ("two", mesh)):
+            (v, (J, st)), g = jax.jit(jax.value_and_grad(lambda p: loss(p, m), has_aux=True))(
+                tune.from_gains(base))
+            out[name] = dict(loss=float(v), J=np.asarray(J).tolist(),
+                             status=np.asarray(st).tolist(), devices=len(J.sharding.device_set),
+                             grad={k: np.asarray(getattr(g, k)).tolist() for k in tune.FIELDS})
+        print(json.dumps(out))
+    """)
+    env = dict(os.environ, XLA_FLAGS=os.environ.get("XLA_FLAGS", "")
+               + " --xla_force_host_platform_device_count=2")
+    proc = subprocess.run([sys.executable, "-c", code], env=env, text=True,
+                          capture_output=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    res = json.loads(proc.stdout.strip().splitlines()[-1])
+    one, two = res["one"], res["two"]
+    assert (one["devices"], two["devices"]) == (1, 2)
+    assert two["loss"] == pytest.approx(one["loss"], rel=1e-14)
+    np.testing.assert_allclose(two["J"], one["J"], rtol=1e-14)
+    assert two["status"] == one["status"] == [0, 2, 0, 5]
     for k in tune.FIELDS:
-        np.testing.assert_allclose(np.asarray(two["grad"][k]), np.asarray(getattr(g, k)),
-                                   rtol=1e-7, atol=1e-12 * float(jnp.max(jnp.abs(g.K_p))),
+        np.testing.assert_allclose(two["grad"][k], one["grad"][k], rtol=1e-13, atol=1e-15,
                                    err_msg=k)
+    # The tuned fields get a gradient (a missing sum over devices would halve it).
+    assert all(np.any(np.asarray(one["grad"][k]) != 0) for k in ("K_p", "K_o", "K_q", "eps"))
 
 
 def test_tuner_lowers_validation_loss_and_keeps_frozen(setup):
