@@ -93,9 +93,9 @@ class RolloutConfig:
     ``saturate``: clip the applied torque to ``+-plant.tau_max``,
     ``check_assumption``: measure (29) along the trajectory, ``sigma_min``: the
     singularity threshold ``delta``, ``stop_on``: status names that end (freeze) a
-    rollout; ``checkpoint``: wrap each RK4 step in ``jax.checkpoint``, so
-    reverse-mode gradients store one state per step and recompute the step's
-    internals (memory bounded for long horizons).
+    rollout; ``checkpoint``: wrap each RK4 step and each of its stages in
+    ``jax.checkpoint``, so reverse-mode gradients store one state per step and
+    recompute the step's internals (memory bounded for long horizons).
     """
 
     dt: float = 1e-3
@@ -212,6 +212,14 @@ def _batch_anchor(dtype, *trees):
             continue
         s = s + jnp.ravel(jnp.asarray(leaf))[0].astype(dtype)
     return jnp.where(jnp.isfinite(s), jnp.abs(s) * 0, jnp.zeros((), dtype))
+
+
+def remat(f):
+    """``jax.checkpoint`` of a loop body: its backward pass recomputes ``f`` from its
+    inputs. ``prevent_cse=False``: the bodies here are inside ``scan`` / ``fori_loop``,
+    where XLA cannot merge the recomputation with the original (JAX's own advice), and
+    the barriers it would add only split XLA's fusions."""
+    return jax.checkpoint(f, prevent_cse=False)
 
 
 KINEMATIC_FIELDS = ("a", "alpha", "d", "offset", "base_p", "base_R", "tool_p", "tool_R")
@@ -380,7 +388,13 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
             return x_next, k_sum, tau_held, s1
 
         zeros = lambda tree: jax.tree_util.tree_map(lambda a: jnp.zeros_like(a) + anchor, tree)
-        _, k_sum, _, s1 = jax.lax.fori_loop(0, 4, stage, (x, zeros(x), zeros(x[0]), s1_init))
+        # Reverse mode (cfg.checkpoint): each stage is rematerialised too, so the backward
+        # pass of a step keeps only the stage carries, not every intermediate of the law
+        # and the plant stacked over the four stages (measured, 8 samples x 1000 steps on
+        # two devices: gradient 5.46 s -> 3.72 s, build 155 s -> 109 s, with prevent_cse
+        # off: inside loops XLA cannot merge a recomputation with the original anyway).
+        body = remat(stage) if cfg.checkpoint else stage
+        _, k_sum, _, s1 = jax.lax.fori_loop(0, 4, body, (x, zeros(x), zeros(x[0]), s1_init))
         q, qd, phi = jax.tree_util.tree_map(lambda a, b: a + dt / 6.0 * b, x, k_sum)
         phi_n = la.safe_norm_seq(phi)
         return (q, qd, [p / phi_n for p in phi]), s1
@@ -512,7 +526,7 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
 
     def outer(state: State, j):
         ks = j * cfg.trace_every + jnp.arange(cfg.trace_every)
-        state, _ = jax.lax.scan(jax.checkpoint(step) if cfg.checkpoint else step, state, ks)
+        state, _ = jax.lax.scan(remat(step) if cfg.checkpoint else step, state, ks)
         row = state.row
         # Kinematic health at trace points only (an eigen-decomposition per step is costly).
         sig, manip = health(state.q)

@@ -86,7 +86,8 @@ def test_gradient_vs_horizon_matches_finite_differences(setup):
     scn, spec, _, _, _ = setup
     freeze = ("K_o", "K_q", "rho", "eps", "k", "weights")
     h = 1e-5
-    shifted = lambda s: dataclasses.replace(scn.gains, K_p=scn.gains.K_p.at[0].multiply(np.exp(s * h)))
+    K_p = scn.gains.K_p
+    shifted = lambda s: dataclasses.replace(scn.gains, K_p=K_p.at[0].multiply(np.exp(s * h)))
     diag = tune.gradient_vs_horizon(scn, spec, {"paper": scn.gains, "up": shifted(1),
                                                 "dn": shifted(-1)}, size=1, freeze=freeze)
     d = diag["paper"]
