@@ -27,18 +27,19 @@ N_STATES = 3
 
 @pytest.fixture(scope="module", params=["puma_position", "panda"])
 def laws_at_states(request):
-    """Every law at ``N_STATES`` random states (one compile per law), and the states:
-    the cases and states of ``test_controller`` (PUMA position task and Panda pose task,
-    self-motion criteria on, ``rho_q`` state-dependent)."""
+    """Every law at ``N_STATES`` random states (one program for all the laws: XLA computes
+    what they share once), and the states: the cases and states of ``test_controller``
+    (PUMA position task and Panda pose task, self-motion criteria on, ``rho_q``
+    state-dependent)."""
     model, traj, cfg, gains = _case(request.param)
     q, qd, phi, t, _ = _states(model, cfg, np.random.default_rng(7), N_STATES)
     e_ref = jnp.asarray([[1.0, 0, 0, 0]] * N_STATES)
-    out = {}
-    for law in ctl.LAWS:
-        c = dataclasses.replace(cfg, law=law)
-        f = jax.jit(jax.vmap(lambda t_, q_, qd_, p_, e_, c=c: ctl.control(
-            model, gains, c, traj, t_, q_, qd_, p_, e_)))
-        out[law] = f(t, q, qd, phi, e_ref)
+
+    def every_law(t_, q_, qd_, p_, e_):
+        return {law: ctl.control(model, gains, dataclasses.replace(cfg, law=law), traj, t_, q_,
+                                 qd_, p_, e_) for law in ctl.LAWS}
+
+    out = jax.jit(jax.vmap(every_law))(t, q, qd, phi, e_ref)
     return model, cfg, gains, (q, qd), out
 
 
@@ -66,7 +67,7 @@ def test_no_robust_is_the_law_minus_its_robust_term(laws_at_states):
     c, c0 = out["robust"], out["no_robust"]
     rn = jnp.linalg.norm(c.r_q, axis=1)
     robust = c.r_q * (c.rho_q**2 / (rn * c.rho_q + gains.eps))[:, None]
-    assert_close(c0.tau, c.tau - robust, "identity")  # two programs: round-off apart
+    assert_close(c0.tau, c.tau - robust, "identity")  # round-off apart
     assert float(jnp.max(jnp.abs(robust))) > 1e-3  # the term is there to remove
     for i in range(N_STATES):
         M, C, G, F = _arrays(model, q[i], qd[i])
