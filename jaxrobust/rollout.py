@@ -390,9 +390,9 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
         zeros = lambda tree: jax.tree_util.tree_map(lambda a: jnp.zeros_like(a) + anchor, tree)
         # Reverse mode (cfg.checkpoint): each stage is rematerialised too, so the backward
         # pass of a step keeps only the stage carries, not every intermediate of the law
-        # and the plant stacked over the four stages (measured, 8 samples x 1000 steps on
-        # two devices: gradient 5.46 s -> 3.72 s, build 155 s -> 109 s, with prevent_cse
-        # off: inside loops XLA cannot merge a recomputation with the original anyway).
+        # and the plant stacked over the four stages. Measured (8 samples x 1000 steps, two
+        # devices, both programs in one process): build 165 s -> 145 s, the gradient's run
+        # time unchanged within the spread, gradients equal to 4e-16.
         body = remat(stage) if cfg.checkpoint else stage
         _, k_sum, _, s1 = jax.lax.fori_loop(0, 4, body, (x, zeros(x), zeros(x[0]), s1_init))
         q, qd, phi = jax.tree_util.tree_map(lambda a, b: a + dt / 6.0 * b, x, k_sum)
