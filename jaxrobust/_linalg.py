@@ -155,6 +155,71 @@ def materialize(tree):
                                   tree)
 
 
+# Cody-Waite reduction by pi/2 and the minimax kernels of fdlibm's k_sin.c / k_cos.c
+# (Sun Microsystems, freely redistributable): the double-precision constants.
+_PIO2_1 = 1.57079632673412561417e00  # the first 33 bits of pi/2
+_PIO2_2 = 6.07710050630396597660e-11  # the next 33 bits
+_PIO2_2T = 2.02226624879595063154e-21  # pi/2 - _PIO2_1 - _PIO2_2
+_INV_PIO2 = 6.36619772367581382433e-01
+_SIN = (-1.66666666666666324348e-01, 8.33333333332248946124e-03, -1.98412698298579493134e-04,
+        2.75573137070700676789e-06, -2.50507602534068634195e-08, 1.58969099521155010221e-10)
+_COS = (4.16666666666666019037e-02, -1.38888888888741095749e-03, 2.48015872894767294178e-05,
+        -2.75573143513906633035e-07, 2.08757232129817482790e-09, -1.13596475577881948265e-11)
+
+
+def _horner(coeffs, z):
+    out = coeffs[-1]
+    for c in coeffs[-2::-1]:
+        out = c + z * out
+    return out
+
+
+def _sincos_poly(x):
+    """``(cos x, sin x)`` in plain arithmetic, so that XLA:CPU vectorises it over the
+    batch (its ``sin``/``cos`` are scalar libm calls, ~7 ns a pair per element against
+    ~1 ns here). ``x = k pi/2 + r``, ``|r| <= pi/4``, with ``k pi/2`` in three parts
+    (the first two products exact for ``|x| < 2^20 pi/2``), then fdlibm's kernels:
+    within 2 ulp of the libm values for ``|x| <= 1e5`` (tested); past ``~1.6e6`` rad
+    the reduction loses accuracy and the values, still a unit pair, are not libm's
+    (only a diverging state gets there). Non-finite ``x`` gives NaN, as libm does."""
+    if jnp.issubdtype(x.dtype, jnp.floating) and jnp.finfo(x.dtype).bits < 64:
+        return jnp.cos(x), jnp.sin(x)  # the kernels are float64's
+    k = jnp.round(x * _INV_PIO2)
+    # |r| <= pi/4 up to rounding where the reduction is accurate; the clip keeps the
+    # kernels' inputs bounded (and cos^2 + sin^2 = 1) for the huge angles of a diverging
+    # state, where the reduction's r is round-off: sin, cos stay in [-1, 1] there.
+    r = jnp.clip(((x - k * _PIO2_1) - k * _PIO2_2) - k * _PIO2_2T, -0.8, 0.8)
+    z = r * r
+    s = r + (r * z) * _horner(_SIN, z)
+    hz = 0.5 * z
+    w = 1.0 - hz
+    c = w + (((1.0 - w) - hz) + (z * z) * _horner(_COS, z))
+    quad = k - 4.0 * jnp.floor(0.25 * k)  # k mod 4, in floating point (no overflow)
+    sin = jnp.where(quad == 0, s, jnp.where(quad == 1, c, jnp.where(quad == 2, -s, -c)))
+    cos = jnp.where(quad == 0, c, jnp.where(quad == 1, -s, jnp.where(quad == 2, -c, s)))
+    return cos, sin
+
+
+@jax.custom_jvp
+def sincos(x):
+    """``(cos x, sin x)`` of a scalar (a batch vector under ``vmap``): vectorisable
+    arithmetic (:func:`_sincos_poly`), each value computed once (:func:`materialize`),
+    also in derivatives: the tangent ``(-sin x dx, cos x dx)`` reads the same two values.
+
+    ``jnp.cos`` differentiates to a fresh ``sin(x)`` (and ``jnp.sin`` to a fresh
+    ``cos(x)``), which XLA:CPU, counting them cheap, copies into every consumer loop:
+    under the law's ``jax.jvp`` each joint angle's sine and cosine were evaluated three
+    times per RK4 stage, each a scalar libm call per sample."""
+    return materialize(_sincos_poly(x))
+
+
+@sincos.defjvp
+def _sincos_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    c, s = sincos(x)
+    return (c, s), (-s * dx, c * dx)
+
+
 def eigvalsh_jacobi(A, sweeps: int = 8):
     """Eigenvalues (unsorted) of a small symmetric ``(n, n)`` matrix by cyclic Jacobi
     rotations, without LAPACK: :func:`eigvalsh_sym` on its entries.

@@ -87,8 +87,8 @@ def chain(robot: Robot, q, kp: KinParams | None = None) -> Chain:
     theta = [q[i] + kp.offset[i] for i in range(n)]
     # One joint at a time, as a batch of samples: a sample's cos/sin then does not
     # depend on its neighbours in an array (vectorised and scalar libm code differ in
-    # the last bit). Materialised: XLA would re-evaluate them in every term.
-    cos, sin = la.materialize(([jnp.cos(x) for x in theta], [jnp.sin(x) for x in theta]))
+    # the last bit). Each computed once, derivatives included (la.sincos).
+    cos, sin = (list(v) for v in zip(*(la.sincos(x) for x in theta), strict=True))
     Rs, ps, axes, points = [], [], [], []
     for i in range(n):
         c, s = cos[i], sin[i]

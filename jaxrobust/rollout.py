@@ -308,7 +308,7 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
         for a_j, f_j, p_j, b_j in dist:
             s = b_j
             for a, f, p in zip(a_j, f_j, p_j, strict=True):
-                s = s + a * jnp.sin(f * t + p)
+                s = s + a * la.sincos(f * t + p)[1]  # vectorised sine (la.sincos)
             out.append(s)
         return out
 

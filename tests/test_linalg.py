@@ -27,3 +27,32 @@ def test_jacobi_eigenvalues_match_lapack(n, rng):
     scale = np.max(np.abs(want), axis=1, keepdims=True)
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-13 * float(np.max(scale)))
     assert abs(got[20, 0] - 1e-9) < 1e-13  # the small one, to absolute round-off
+
+
+def test_sincos_matches_libm_to_two_ulp_and_differentiates(rng):
+    # la.sincos (the hot path's vectorisable sine and cosine, fdlibm's kernels after a
+    # Cody-Waite reduction) against NumPy's libm: joint angles, phases f t + p of the
+    # disturbance up to 1e5 rad, the quadrant edges k pi/4, and non-finite inputs.
+    x = np.concatenate([rng.uniform(-7, 7, 20000), rng.uniform(-1e5, 1e5, 20000),
+                        np.arange(-64, 65) * np.pi / 4, [0.0, -0.0, 1e-300, -5e-324]])
+    c, s = (np.asarray(v) for v in jax.jit(jax.vmap(la.sincos))(jnp.asarray(x)))
+    for got, want in ((c, np.cos(x)), (s, np.sin(x))):
+        ulps = np.abs(got - want) / np.spacing(np.maximum(np.abs(want), 2.0**-1022))
+        # The result's own ulp, or that of the reduced argument near a zero of the function.
+        scale = np.maximum(np.abs(want), np.spacing(np.abs(x)))
+        assert np.all((ulps <= 2) | (np.abs(got - want) <= 2 * np.spacing(scale))), \
+            float(np.max(ulps))
+    bad = np.asarray(jax.jit(la.sincos)(jnp.asarray([np.inf, -np.inf, np.nan])))
+    assert np.all(np.isnan(bad))
+    # The huge angles of a diverging state: not libm's values, but a unit pair.
+    huge = jnp.asarray([1e7, -3e12, 1e20, 1.7e308])
+    c, s = (np.asarray(v) for v in jax.jit(jax.vmap(la.sincos))(huge))
+    np.testing.assert_allclose(c * c + s * s, 1.0, rtol=1e-15)
+    # Derivatives: the custom tangent, first and second order, against cos / -sin.
+    x0 = jnp.asarray(0.7)
+    dc, ds = jax.jvp(la.sincos, (x0,), (jnp.asarray(1.0),))[1]
+    np.testing.assert_allclose([float(dc), float(ds)], [-np.sin(0.7), np.cos(0.7)], rtol=1e-15)
+    d2 = jax.grad(jax.grad(lambda v: la.sincos(v)[1]))(x0)
+    np.testing.assert_allclose(float(d2), -np.sin(0.7), rtol=1e-15)
+    g = jax.grad(lambda v: jnp.sum(jnp.stack(la.sincos(v)) * jnp.asarray([2.0, 3.0])))(x0)
+    np.testing.assert_allclose(float(g), -2 * np.sin(0.7) + 3 * np.cos(0.7), rtol=1e-15)
