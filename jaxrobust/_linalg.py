@@ -220,7 +220,7 @@ def _sincos_jvp(primals, tangents):
     return (c, s), (-s * dx, c * dx)
 
 
-def eigvalsh_jacobi(A, sweeps: int = 8):
+def eigvalsh_jacobi(A, sweeps: int | None = None):
     """Eigenvalues (unsorted) of a small symmetric ``(n, n)`` matrix by cyclic Jacobi
     rotations, without LAPACK: :func:`eigvalsh_sym` on its entries.
 
@@ -314,48 +314,63 @@ def congruence3(R, S):
 
 
 def _jacobi_rotation(app, aqq, apq, tiny):
-    """``(c, s)`` of the Jacobi rotation that zeroes ``apq`` (Numerical Recipes 11.1)."""
+    """``(c, t)``, ``t = s / c``, of the Jacobi rotation that zeroes ``apq`` (Numerical
+    Recipes 11.1)."""
     nz = jnp.abs(apq) > tiny
     theta = (aqq - app) / (2.0 * jnp.where(nz, apq, 1.0))
     t = jnp.where(theta >= 0, 1.0, -1.0) / (jnp.abs(theta) + jnp.sqrt(theta * theta + 1.0))
     t = jnp.where(nz, t, 0.0)
     c = 1.0 / jnp.sqrt(t * t + 1.0)
-    return c, t * c
+    return c, t
 
 
-def eigvalsh_sym(A, sweeps: int = 8):
+def eigvalsh_sym(A, sweeps: int | None = None):
     """Eigenvalues (unsorted) of a small symmetric matrix given as a nested list
-    ``A[i][j]`` of scalars (both triangles), by cyclic Jacobi rotations.
+    ``A[i][j]`` of scalars (only ``j >= i`` is read), by cyclic Jacobi rotations.
 
-    Each sweep zeroes every off-diagonal entry once; convergence is quadratic, so 8
-    sweeps leave the off-diagonal at round-off for the 3x3 to 7x7 matrices used here
-    (tested against LAPACK). Scalar-level, for the hot path: every entry is one batch
-    vector, and the rows and columns each rotation writes are materialised (every later
-    rotation reads them).
+    Each sweep zeroes every off-diagonal entry once; convergence is quadratic: the
+    default ``max(6, n)`` sweeps leave the eigenvalues at round-off for the 3x3 to 7x7
+    matrices used here (measured on 2,400 random, near-singular and near-repeated
+    matrices per size: relative error 1e-15 at 6 sweeps, 1e-10 at 5 for 7x7; tested
+    against LAPACK). Scalar-level, for the hot path: every entry is one batch
+    vector. Only the upper triangle is kept: the rotation ``(p, q)`` sets ``a_pq = 0``,
+    moves ``t a_pq`` between ``a_pp`` and ``a_qq`` and turns the other entries of rows
+    ``p`` and ``q`` (Rutishauser's form, Numerical Recipes 11.1); those ``2 n - 2``
+    values, and ``(c, s)``, are materialised (every later rotation reads them).
     """
     n = len(A)
+    sweeps = max(6, n) if sweeps is None else sweeps
     tiny = jnp.finfo(jnp.result_type(A[0][0])).tiny
+    key = lambda i, j: (i, j) if i < j else (j, i)
 
-    def sweep(_, A):
-        A = [list(r) for r in A]
+    def sweep(_, carry):
+        d, u = list(carry[0]), dict(zip(pairs, carry[1], strict=True))
         for p in range(n - 1):
             for q in range(p + 1, n):
-                c, s = materialize(_jacobi_rotation(A[p][p], A[q][q], A[p][q], tiny))
-                rp, rq = A[p], A[q]
-                A[p] = [c * x - s * y for x, y in zip(rp, rq, strict=True)]
-                A[q] = [s * x + c * y for x, y in zip(rp, rq, strict=True)]
+                apq = u[(p, q)]
+                c, t = materialize(_jacobi_rotation(d[p], d[q], apq, tiny))
+                s = t * c
+                tau = s / (1.0 + c)
+                new = {p: d[p] - t * apq, q: d[q] + t * apq}
+                d[p], d[q] = new[p], new[q]
+                u[(p, q)] = jnp.zeros_like(apq)
                 for r in range(n):
-                    x, y = A[r][p], A[r][q]
-                    A[r][p], A[r][q] = c * x - s * y, s * x + c * y
-                rows = materialize((A[p], A[q], [A[r][p] for r in range(n)],
-                                    [A[r][q] for r in range(n)]))
-                A[p], A[q] = list(rows[0]), list(rows[1])
-                for r in range(n):
-                    A[r][p], A[r][q] = rows[2][r], rows[3][r]
-        return [tuple(r) for r in A]
+                    if r in (p, q):
+                        continue
+                    arp, arq = u[key(r, p)], u[key(r, q)]
+                    u[key(r, p)] = arp - s * (arq + tau * arp)
+                    u[key(r, q)] = arq + s * (arp - tau * arq)
+                written = [key(r, x) for r in range(n) if r not in (p, q) for x in (p, q)]
+                vals = materialize(([d[p], d[q]], [u[k] for k in written]))
+                d[p], d[q] = vals[0]
+                u.update(zip(written, vals[1], strict=True))
+        return tuple(d), tuple(u[k] for k in pairs)
 
-    A = jax.lax.fori_loop(0, sweeps, sweep, [tuple(A[i][j] for j in range(n)) for i in range(n)])
-    return [A[i][i] for i in range(n)]
+    pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
+    d0 = tuple(A[i][i] for i in range(n))
+    u0 = tuple(A[i][j] for i, j in pairs)
+    d, _ = jax.lax.fori_loop(0, sweeps, sweep, (d0, u0))
+    return list(d)
 
 
 def entries(x) -> list:

@@ -213,16 +213,19 @@ def test_vmap_equals_loop(batch):
     _, loop, batched = batch
     for i, res in enumerate(loop):
         one = jax.tree_util.tree_map(lambda x, i=i: x[i], batched)
-        assert int(one.status) == int(res.status), BATCH[i]
         if BATCH[i] == "runaway":
             # Its state grows by orders of magnitude per step, so the last-bit differences
             # between the two programs (XLA rounds some expressions differently in the
             # batched one) grow to O(1) before the overflow stops it: the same step, the
-            # same flags, both non-finite or huge.
+            # same flags, both non-finite or huge. The unwinding flag (e_eta < 0 once) is
+            # the sign of an O(1)-perturbed quaternion there, so it is not compared.
+            keep = ~ro.UNWINDING
+            assert int(one.status) & keep == int(res.status) & keep, BATCH[i]
             assert float(one.metrics.t_fail) == float(res.metrics.t_fail)
             assert float(one.metrics.assumption_ratio_max) > 1e50
             assert float(res.metrics.assumption_ratio_max) > 1e50
             continue
+        assert int(one.status) == int(res.status), BATCH[i]
         assert_close(one.metrics, res.metrics, (1e-9, 1e-12), err_msg=BATCH[i])
         if BATCH[i] == "absurd_rho":
             # tau = ... + r_q rho^2 / (...) is +-inf at the first step, its sign that of
