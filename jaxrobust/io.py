@@ -39,11 +39,15 @@ def write_json(path, obj) -> Path:
     return path
 
 
-def write_npz(path, arrays: dict) -> Path:
-    """Plain numeric arrays only, so ``np.load(path)`` works with ``allow_pickle=False``."""
+def write_npz(path, arrays: dict, compress: bool = True) -> Path:
+    """Plain numeric arrays only, so ``np.load(path)`` works with ``allow_pickle=False``.
+    ``compress=False`` stores them as they are: for float traces, which deflate hardly
+    shrinks (a 4160-sample run's envelopes: 18.7 MB compressed in 0.68 s, 20.0 MB stored
+    in 0.08 s)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(path, **{k: np.asarray(v) for k, v in arrays.items()})
+    save = np.savez_compressed if compress else np.savez
+    save(path, **{k: np.asarray(v) for k, v in arrays.items()})
     return path
 
 

@@ -50,7 +50,8 @@ def write_report(out, scn, spec, data, summary, per, cfg, timing, seed,
     io.write_npz(out / "samples.npz", npz)
     t, series = envelope_series(scn, data, cfg)
     io.write_npz(out / "envelopes.npz", {"t": t, "e_p": data["trace_e_p"],
-                                         "e_eps": data["trace_e_eps"], "z": data["trace_z"]})
+                                         "e_eps": data["trace_e_eps"], "z": data["trace_z"]},
+                 compress=False)
     ok = (data["status"] & cfg.stop_mask) == 0
     figs = {}
     if ok.any():
