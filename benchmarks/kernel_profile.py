@@ -27,10 +27,13 @@ import glob
 import json
 import os
 import re
+import sys
 import tempfile
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+from pieces import computations  # noqa: E402
 
 SCOPED = {  # module -> functions wrapped in a named scope of their own name
     "controller": ("_kinematic_terms", "_reference_velocity", "_torque", "subtask_error"),
@@ -61,20 +64,13 @@ def add_scopes(jax):
 
 
 def fused_op_names(hlo: str):
-    """``(fusion instruction -> its fused computation, computation -> op_names)``."""
-    comps, cur = {}, None
-    for line in hlo.splitlines():
-        m = re.match(r"^%?([\w.\-]+) .*\{\s*$", line)
-        if m and not line.startswith(" "):
-            cur = m.group(1)
-            comps[cur] = []
-            continue
-        if cur and line.startswith("}"):
-            cur = None
-        elif cur and " parameter(" not in line and " constant(" not in line:
-            m = re.search(r'op_name="([^"]*)"', line)
-            if m:
-                comps[cur].append(m.group(1))
+    """``(fusion instruction -> its fused computation, computation -> op_names)``; the
+    HLO's computations split by :func:`pieces.computations`."""
+    comps = {}
+    for name, lines in computations(hlo).items():
+        comps[name] = [m.group(1) for line in lines
+                       if " parameter(" not in line and " constant(" not in line
+                       for m in [re.search(r'op_name="([^"]*)"', line)] if m]
     calls = {}
     for line in hlo.splitlines():
         m = re.match(r"\s*(?:ROOT )?%([\w.\-]+) = .*? fusion\(.*calls=%([\w.\-]+)", line)
