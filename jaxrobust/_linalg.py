@@ -336,7 +336,8 @@ def eigvalsh_sym(A, sweeps: int | None = None):
     vector. Only the upper triangle is kept: the rotation ``(p, q)`` sets ``a_pq = 0``,
     moves ``t a_pq`` between ``a_pp`` and ``a_qq`` and turns the other entries of rows
     ``p`` and ``q`` (Rutishauser's form, Numerical Recipes 11.1); those ``2 n - 2``
-    values, and ``(c, s)``, are materialised (every later rotation reads them).
+    values, and the rotation's ``(c, t)``, are materialised (every later rotation reads
+    them).
     """
     n = len(A)
     sweeps = max(6, n) if sweeps is None else sweeps
@@ -351,8 +352,7 @@ def eigvalsh_sym(A, sweeps: int | None = None):
                 c, t = materialize(_jacobi_rotation(d[p], d[q], apq, tiny))
                 s = t * c
                 tau = s / (1.0 + c)
-                new = {p: d[p] - t * apq, q: d[q] + t * apq}
-                d[p], d[q] = new[p], new[q]
+                d[p], d[q] = d[p] - t * apq, d[q] + t * apq
                 u[(p, q)] = jnp.zeros_like(apq)
                 for r in range(n):
                     if r in (p, q):

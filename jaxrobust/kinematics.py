@@ -85,9 +85,8 @@ def chain(robot: Robot, q, kp: KinParams | None = None) -> Chain:
     n = robot.dof
     R, p = kp.base_R, kp.base_p
     theta = [q[i] + kp.offset[i] for i in range(n)]
-    # One joint at a time, as a batch of samples: a sample's cos/sin then does not
-    # depend on its neighbours in an array (vectorised and scalar libm code differ in
-    # the last bit). Each computed once, derivatives included (la.sincos).
+    # One joint at a time, each a batch of samples: vectorised arithmetic, each value
+    # computed once, derivatives included (la.sincos).
     cos, sin = (list(v) for v in zip(*(la.sincos(x) for x in theta), strict=True))
     Rs, ps, axes, points = [], [], [], []
     for i in range(n):

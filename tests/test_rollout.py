@@ -227,16 +227,16 @@ def test_vmap_equals_loop(batch):
             continue
         assert int(one.status) == int(res.status), BATCH[i]
         assert_close(one.metrics, res.metrics, (1e-9, 1e-12), err_msg=BATCH[i])
+        got, want = dict(one.traces), dict(res.traces)  # copies: the fixture is shared
         if BATCH[i] == "absurd_rho":
             # tau = ... + r_q rho^2 / (...) is +-inf at the first step, its sign that of
             # r_q at t = 0, where r_q is round-off (the arm starts on the path, at rest):
             # the two programs agree on where the trace is infinite, not on that sign.
-            for k, v in one.traces.items():
-                a, b = np.asarray(v), np.asarray(res.traces[k])
+            for k in got:
+                a, b = np.asarray(got[k]), np.asarray(want[k])
                 np.testing.assert_array_equal(np.isinf(a), np.isinf(b), err_msg=k)
-                one.traces[k] = np.where(np.isinf(a), np.abs(a), a)
-                res.traces[k] = np.where(np.isinf(b), np.abs(b), b)
-        assert_close(one.traces, res.traces, (1e-9, 1e-12), err_msg=BATCH[i])
+                got[k], want[k] = (np.where(np.isinf(x), np.abs(x), x) for x in (a, b))
+        assert_close(got, want, (1e-9, 1e-12), err_msg=BATCH[i])
 
 
 def test_eps_shrinks_the_ultimate_ball(scn_a, batch):
