@@ -52,16 +52,21 @@ def write_npz(path, arrays: dict, compress: bool = True) -> Path:
 
 
 def write_csv(path, columns: dict) -> Path:
-    """Columns of equal length ``name -> (N,)`` as a CSV table with a header row."""
+    """Columns of equal length ``name -> (N,)`` as a CSV table with a header row (floats
+    to 10 significant digits; formatted column by column, as Python values)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     names = list(columns)
     cols = [np.asarray(columns[k]).reshape(-1) for k in names]
+    if len({len(c) for c in cols}) > 1:
+        raise ValueError("columns of unequal length: "
+                         f"{ {k: len(c) for k, c in zip(names, cols, strict=True)} }")
+    text = [[f"{v:.10g}" for v in c.tolist()] if np.issubdtype(c.dtype, np.floating)
+            else [str(v) for v in c.tolist()] for c in cols]
     with open(path, "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(names)
-        for row in zip(*cols, strict=True):
-            w.writerow([f"{v:.10g}" if isinstance(v, (float, np.floating)) else v for v in row])
+        w.writerows(zip(*text, strict=True))
     return path
 
 
@@ -210,19 +215,25 @@ def remove_stale_tmp(chunks_dir, mine: set) -> None:
             pass
 
 
-def merge(out, n_samples: int, chunk: int) -> dict:
+def merge(out, n_samples: int, chunk: int, written: dict | None = None) -> dict:
     """Concatenate the complete chunk files of ``out`` in sample order (a missing or
-    unreadable chunk is left out and the result marked ``incomplete``)."""
+    unreadable chunk is left out and the result marked ``incomplete``). ``written``:
+    chunks this process has just written, ``k -> part`` as written, taken from memory
+    instead of being read back."""
     chunks_dir = Path(out) / "chunks"
     n_chunks = -(-n_samples // chunk)
+    written = written or {}
     parts = [p for k in range(n_chunks)
-             if (p := read_chunk(chunks_dir, k, chunk, n_samples)) is not None]
+             if (p := written.get(k) or read_chunk(chunks_dir, k, chunk, n_samples))
+             is not None]
     if not parts:
         return {}
     merged = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-    order = np.argsort(merged["index"], kind="stable")
-    # worst_*: one entry per chunk (its worst sample's vector traces), not per sample.
-    merged = {k: v if k.startswith("worst_") else v[order] for k, v in merged.items()}
+    idx = merged["index"]
+    if not np.all(idx[1:] > idx[:-1]):  # chunks are in order: sorting is then a copy
+        order = np.argsort(idx, kind="stable")
+        # worst_*: one entry per chunk (its worst sample's vector traces), not per sample.
+        merged = {k: v if k.startswith("worst_") else v[order] for k, v in merged.items()}
     have = len(merged["index"])
     if have != n_samples:
         merged["incomplete"] = np.asarray(True)

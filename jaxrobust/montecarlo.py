@@ -86,15 +86,35 @@ def worst_position(status, z_sup, stop_mask: int) -> int:
     return int(np.argmax(np.where(ok, z_sup, -np.inf)))
 
 
-def keep_worst(part: dict, stop_mask: int) -> dict:
-    """Replace a chunk's vector traces (``trace_tau`` ...) by those of its worst sample:
-    the largest ``sup ||z_q||`` among the samples no ``stop_on`` event stopped
-    (``worst_index = -1`` and NaN traces where every sample stopped). The report
-    draws the run's worst sample from these (one per chunk): no second program."""
-    j = worst_position(part["status"], part["m_z_sup"], stop_mask)
+def shard_worst(out: dict, stop_mask: int) -> dict:
+    """In the batch program, on one device's samples ``out`` (``name -> (b, ...)``): keep
+    the vector traces (``trace_tau`` ...) of its worst sample only, as ``shard_worst_*``
+    ``(1, ...)``, and that sample's position ``shard_worst_position (1,)``, chosen as
+    :func:`worst_position` chooses (a device whose samples all stopped keeps its first).
+    A chunk returns one sample's vector traces per device, not one per sample."""
+    ok = (out["status"] & stop_mask) == 0
+    j = jnp.argmax(jnp.where(ok, out["m_z_sup"], -jnp.inf))
     for name in WORST_TRACES:
-        tr = part.pop(f"trace_{name}")
-        part[f"worst_{name}"] = (tr[j] if j >= 0 else np.full_like(tr[0], np.nan))[None]
+        out[f"shard_worst_{name}"] = out.pop(f"trace_{name}")[j][None]
+    out["shard_worst_position"] = j[None]
+    return out
+
+
+def keep_worst(part: dict, stop_mask: int, per_device: int) -> dict:
+    """Replace a chunk's per-device worst traces (:func:`shard_worst`; ``per_device``
+    samples each) by those of the chunk's worst sample: the largest ``sup ||z_q||`` among
+    the samples no ``stop_on`` event stopped (``worst_index = -1`` and NaN traces where
+    every sample stopped). The report draws the run's worst sample from these (one per
+    chunk): no second program."""
+    j = worst_position(part["status"], part["m_z_sup"], stop_mask)
+    d = max(j, 0) // per_device  # the chunk's worst is its device's worst
+    at = part.pop("shard_worst_position")
+    if j >= 0 and at[d] != j - d * per_device:
+        raise RuntimeError(f"the batch program kept sample {d * per_device + at[d]} as "
+                           f"device {d}'s worst, the host finds {j}")
+    for name in WORST_TRACES:
+        tr = part.pop(f"shard_worst_{name}")[d]
+        part[f"worst_{name}"] = (tr if j >= 0 else np.full_like(tr, np.nan))[None]
     part["worst_index"] = np.asarray([part["index"][j] if j >= 0 else -1])
     return part
 
@@ -131,10 +151,10 @@ def sample_function(scn: S.Scenario, spec: perturb.Spec, seed: int):
         res = ro.rollout(plant, model, a["gains"], a["traj"], dist, init, cfg,
                          scn.controller, key=v["noise_key"], noise=a["noise"],
                          obstacles=a["obstacles"])
-        # M(q) at the start and random configurations, for Theorem 1's m1, m2.
-        mass = uub.mass_samples(plant, model, init.q, seed)
+        # Theorem 1's m1, m2: M(q)'s extreme eigenvalues at the start and random configurations.
+        m1, m2 = uub.eigen_bounds(plant, model, init.q, seed)
         out = {f"m_{k}": x for k, x in res.metrics._asdict().items()}
-        out.update(status=res.status, mass_matrices=mass,
+        out.update(status=res.status, m1=m1, m2=m2,
                    trace_e_p=res.traces["e_p"], trace_e_eps=res.traces["e_eps"],
                    trace_z=res.traces["z"], trace_ratio29=res.traces["ratio29"],
                    **{f"trace_{k}": res.traces[k] for k in WORST_TRACES},
@@ -184,8 +204,11 @@ _COMPILED: dict = {}
 
 def batch_function(scn: S.Scenario, spec: perturb.Spec, seed: int, devices):
     """The jitted batch program ``f(indices, arrays)`` and the sharding of its indices."""
-    one, _ = sample_function(scn, spec, seed)
-    f = jax.vmap(one, in_axes=(0, None))
+    one, cfg = sample_function(scn, spec, seed)
+
+    def f(idx, a):
+        return shard_worst(jax.vmap(one, in_axes=(0, None))(idx, a), cfg.stop_mask)
+
     # shard_map over a mesh of the devices (one device included), not a sharded jit: each
     # device runs the same local program on its ``chunk / devices`` samples, and the large
     # rollout program is not SPMD-partitioned (it compiles as fast as on one device).
@@ -323,6 +346,7 @@ def run(scn: S.Scenario, spec: perturb.Spec, n_samples: int, seed: int, out, *,
         timing["compile_s"] = time.perf_counter() - t0
     bar = Progress(sum(min(chunk, n_samples - k * chunk) for k in mine),
                    sum(min(chunk, n_samples - k * chunk) for k in done), progress)
+    written = {}  # the chunks of this call, merged from memory
     for n_written, k in enumerate(todo, 1):
         idx = np.arange(k * chunk, (k + 1) * chunk, dtype=np.int32)
         valid = idx < n_samples
@@ -331,10 +355,13 @@ def run(scn: S.Scenario, spec: perturb.Spec, n_samples: int, seed: int, out, *,
         t0 = time.perf_counter()
         res = jax.block_until_ready(compiled(x, arrays))
         timing["run_s"] += time.perf_counter() - t0
-        part = {key: np.asarray(val)[valid] for key, val in res.items()}
-        part["m1"], part["m2"] = uub.eigen_bounds(part.pop("mass_matrices"))
+        part = {key: np.asarray(val) for key, val in res.items()}
+        if not valid.all():
+            part = {key: val if key.startswith("shard_worst_") else val[valid]
+                    for key, val in part.items()}
         part["index"] = idx[valid]
-        io.write_chunk(chunks_dir, k, keep_worst(part, cfg.stop_mask))
+        written[k] = keep_worst(part, cfg.stop_mask, chunk // nd)
+        io.write_chunk(chunks_dir, k, written[k])
         timing["samples_run"] += int(valid.sum())
         bar.update(int(valid.sum()))
         _fault_point(n_written)
@@ -352,7 +379,7 @@ def run(scn: S.Scenario, spec: perturb.Spec, n_samples: int, seed: int, out, *,
                          progress)
         distributed.wait_finished(ns, pcount)
         timing = io.job_timing(out, cfg.n_steps, wall_s=time.perf_counter() - t_start)
-    return io.merge(out, n_samples, chunk), timing, cfg
+    return io.merge(out, n_samples, chunk, written), timing, cfg
 
 
 _RUNS = [0]  # run() calls in this process (the same sequence in every process of a job)

@@ -47,7 +47,7 @@ def write_report(out, scn, spec, data, summary, per, cfg, timing, seed,
     io.write_csv(out / "samples.csv", table)
     npz = {k: v for k, v in data.items() if not k.startswith(("trace_", "worst_"))}
     npz.update({k: v for k, v in per.items()})
-    io.write_npz(out / "samples.npz", npz)
+    io.write_npz(out / "samples.npz", npz, compress=False)  # 0.01 s, not 0.23 s, at 4160
     t, series = envelope_series(scn, data, cfg)
     io.write_npz(out / "envelopes.npz", {"t": t, "e_p": data["trace_e_p"],
                                          "e_eps": data["trace_e_eps"], "z": data["trace_z"]},

@@ -104,7 +104,15 @@ def spearman_test(x, y, permutations: int = 2000, seed: int = 0) -> dict:
     ``permutations`` of the sample order for every row and every response) and
     ``ci95_low``, ``ci95_high`` (Fisher's z with Bonett & Wright's variance ``(1 + rho^2 /
     2) / (n - 3)``; approximate). A constant row has ``rho = p = NaN``. Samples where any
-    response or any row is non-finite are dropped."""
+    response or any row is non-finite are dropped.
+
+    Where neither row has ties, its ranks are a permutation of ``0 .. n-1``, so ``rho``
+    under a random reordering has one distribution for every such pair: that of
+    ``sum_t c_t c_pi(t) / sum_t c_t^2`` (``c`` the centred ranks, ``pi`` uniform). One
+    dot product per permutation then serves all of them (each p-value is still an exact
+    permutation p-value; they share the draws, as before); only rows with ties are
+    reordered and multiplied out. The blocks of permutations run on every core, each
+    from its own seed: the result does not depend on the thread count."""
     x = np.asarray(x, float)
     y = np.asarray(y, float)
     one_x, one_y = x.ndim == 1, y.ndim == 1
@@ -117,8 +125,11 @@ def spearman_test(x, y, permutations: int = 2000, seed: int = 0) -> dict:
            "ci95_high": nan.copy(), "n": n}
     if n >= 3:
         ry = np.stack([_ranks(row) for row in y])
-        ry = ry - ry.mean(axis=1, keepdims=True)
         rx = np.stack([_ranks(row) for row in x])
+        # Tie-free: the ranks are 0 .. n-1 in some order (averaged ranks of ties are not).
+        free_y = np.all(np.sort(ry, axis=1) == np.arange(n), axis=1)  # (r,)
+        free_x = np.all(np.sort(rx, axis=1) == np.arange(n), axis=1)  # (k,)
+        ry = ry - ry.mean(axis=1, keepdims=True)
         rx = rx - rx.mean(axis=1, keepdims=True)
         sx = np.sqrt(np.mean(rx**2, axis=1))  # (k,)
         sy = np.sqrt(np.mean(ry**2, axis=1))  # (r,)
@@ -126,19 +137,8 @@ def spearman_test(x, y, permutations: int = 2000, seed: int = 0) -> dict:
         if good.any():
             denom = n * np.where(sx > 0, sx, 1.0)[None, :] * np.where(sy > 0, sy, 1.0)[:, None]
             rho = ry @ rx.T / denom
-            rng = np.random.default_rng(seed)
-            exceed = np.zeros((r, k))
-            rxT = np.ascontiguousarray(rx.T)
-            # The sample order in the narrowest integer type: shuffling it draws the same
-            # permutations as shuffling any response's values (the swaps do not depend on
-            # the data), so one draw serves every response; blocks of 256 stay in cache.
-            index = np.arange(n, dtype=np.min_scalar_type(max(n - 1, 0)))
-            for start in range(0, permutations, 256):
-                m = min(256, permutations - start)
-                order = rng.permuted(np.broadcast_to(index, (m, n)), axis=1)
-                for i in range(r):
-                    rho_p = (ry[i][order] @ rxT) / denom[i]  # (m, k)
-                    exceed[i] += np.sum(np.abs(rho_p) >= np.abs(rho[i]) * (1 - 1e-12), axis=0)
+            shared = free_y[:, None] & free_x[None, :]  # (r, k): the one null distribution
+            exceed = _permutation_exceedances(rx, ry, denom, rho, shared, permutations, seed)
             p = (1.0 + exceed) / (1.0 + permutations)
             rc = np.clip(rho, -1 + 1e-15, 1 - 1e-15)
             if n > 3:
@@ -154,6 +154,48 @@ def spearman_test(x, y, permutations: int = 2000, seed: int = 0) -> dict:
         v = v[0] if one_y else v
         out[key] = float(v) if np.ndim(v) == 0 else v
     return out
+
+
+PERMUTATION_BLOCK = 256  # permutations drawn at once (each block has its own seed)
+
+
+def _permutation_exceedances(rx, ry, denom, rho, shared, permutations: int, seed: int):
+    """``#{|rho_perm| >= |rho|}`` ``(r, k)`` over ``permutations`` uniform reorderings of the
+    samples, for :func:`spearman_test`: ``shared`` pairs from one statistic per
+    permutation (the tie-free null), the others from their reordered ranks."""
+    import os
+    from concurrent.futures import ThreadPoolExecutor
+
+    r, n = ry.shape
+    c = np.arange(n) - (n - 1) / 2.0  # centred tie-free ranks
+    own_y = np.flatnonzero(~shared.all(axis=1))  # responses with a pair outside `shared`
+    own_x = np.flatnonzero(~shared.all(axis=0))
+    rxT = np.ascontiguousarray(rx[own_x].T)
+    index = np.arange(n, dtype=np.min_scalar_type(max(n - 1, 0)))
+    tol = np.abs(rho) * (1 - 1e-12)
+
+    def block(b):
+        m = min(PERMUTATION_BLOCK, permutations - b * PERMUTATION_BLOCK)
+        order = np.random.default_rng([seed, b]).permuted(np.broadcast_to(index, (m, n)), axis=1)
+        null = np.abs(c[order] @ c) / np.sum(c * c)  # (m,): |rho| of tie-free pairs
+        own = np.zeros((r, len(own_x)))
+        for i in own_y:
+            rho_p = (ry[i][order] @ rxT) / denom[i, own_x]  # (m, k_own)
+            own[i] = np.sum(np.abs(rho_p) >= tol[i, own_x], axis=0)
+        return null, own
+
+    blocks = range(-(-permutations // PERMUTATION_BLOCK))
+    workers = min(len(blocks), len(os.sched_getaffinity(0))) if hasattr(
+        os, "sched_getaffinity") else min(len(blocks), os.cpu_count() or 1)
+    with ThreadPoolExecutor(max(1, workers)) as pool:  # NumPy's shuffle drops the GIL
+        parts = list(pool.map(block, blocks))
+    null = np.sort(np.concatenate([p[0] for p in parts]))
+    exceed = (len(null) - np.searchsorted(null, tol, side="left")).astype(float)
+    if len(own_x) and len(own_y):
+        own = sum(p[1] for p in parts)
+        exceed[np.ix_(own_y, own_x)] = np.where(shared[np.ix_(own_y, own_x)],
+                                                exceed[np.ix_(own_y, own_x)], own[own_y])
+    return exceed
 
 
 def holm(p_values, alpha: float = 0.05):

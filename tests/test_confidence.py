@@ -1,6 +1,7 @@
 """Honest confidence in the Monte Carlo analysis: stopped samples are failures, the bound is
 checked pointwise, every fraction has an interval. Data built by hand: no rollout, no compile."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -129,6 +130,43 @@ def test_sensitivity_says_which_correlations_are_distinguishable(scn, cfg):
     t = stats.spearman_test(rng.normal(size=(200, 30)), rng.normal(size=30), permutations=500)
     assert 0.02 < np.mean(t["p_value"] < 0.05) < 0.1
     assert np.mean((t["ci95_low"] < 0) & (t["ci95_high"] > 0)) > 0.9
+
+
+def test_spearman_permutation_p_values_match_exact_enumeration():
+    # n = 7: all 5040 reorderings enumerated give the exact permutation p-value. The
+    # test's Monte Carlo p-value must agree within its binomial error, for tie-free rows
+    # (the shared null statistic) and rows or responses with ties (reordered one by one).
+    import itertools
+    x = np.array([[3.0, 1, 4, 1.5, 5, 9, 2.6],    # tie-free
+                  [1.0, 1, 2, 2, 3, 3, 3],        # ties
+                  [0.3, 0.1, 0.2, 0.7, 0.5, 0.6, 0.4]])
+    y = np.array([[0.2, 0.1, 0.5, 0.3, 0.6, 0.9, 0.4],  # tie-free
+                  [1.0, 0, 1, 0, 1, 1, 0]])              # ties
+    perms = np.array(list(itertools.permutations(range(7))))
+    t = stats.spearman_test(x, y, permutations=40_000, seed=5)
+    for i in range(2):
+        for j in range(3):
+            rho_all = np.array([stats.spearman(x[j], y[i][p]) for p in perms])
+            exact = np.mean(np.abs(rho_all) >= abs(t["rho"][i, j]) * (1 - 1e-12))
+            assert t["rho"][i, j] == pytest.approx(stats.spearman(x[j], y[i]), abs=1e-12)
+            se = np.sqrt(exact * (1 - exact) / 40_000) + 1e-4
+            assert abs(t["p_value"][i, j] - exact) < 5 * se, (i, j, t["p_value"][i, j], exact)
+    # The same seed gives the same p-values (per-block seeds: any thread count).
+    assert np.array_equal(stats.spearman_test(x, y, permutations=40_000, seed=5)["p_value"],
+                          t["p_value"])
+
+
+def test_eigen_bounds_in_the_program_equal_lapack_on_the_mass_samples(scn):
+    # m1, m2 come from the Monte Carlo program's Jacobi eigenvalues; LAPACK on the same
+    # 65 mass matrices is the oracle.
+    import jax
+    plant = dataclasses.replace(scn.model, mass=scn.model.mass * 1.1)
+    M = np.asarray(jax.jit(lambda p: uub.mass_samples(p, scn.model, scn.init.q, 3))(plant))
+    m1, m2 = jax.jit(lambda p: uub.eigen_bounds(p, scn.model, scn.init.q, 3))(plant)
+    eig = np.linalg.eigvalsh(M)
+    assert M.shape == (uub.N_RANDOM_CONFIGS + 1, 6, 6)
+    assert float(m1) == pytest.approx(eig[:, 0].min(), rel=1e-13)
+    assert float(m2) == pytest.approx(eig[:, -1].max(), rel=1e-13)
 
 
 def test_scenario_epsilon_with_discarded_samples():
