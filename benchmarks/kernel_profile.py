@@ -13,7 +13,7 @@ chunk: the draws, the plants, the mass matrices). The trace events slow the whol
 several-fold, but each loop's own duration is measured around the loop alone, so
 read the shares, not the totals.
 
-    python benchmarks/kernel_profile.py [--batch 1024] [--steps 40]
+    python benchmarks/kernel_profile.py [--batch 1024] [--steps 40] [--trace-every 5]
 
 Prints a table, writes ``benchmarks/results/kernel_profile.json``.
 """
@@ -83,6 +83,9 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--batch", type=int, default=1024)
     ap.add_argument("--steps", type=int, default=40, help="steps of 1 ms (>= 10)")
+    ap.add_argument("--trace-every", type=int, default=5,
+                    help="steps per trace point (the health check's rate; 5 as in "
+                         "mc_rate.py's 1 s runs, whatever --steps is)")
     ap.add_argument("--depth", type=int, default=2, help="scopes per row")
     ap.add_argument("--out", default=str(HERE / "results" / "kernel_profile.json"))
     args = ap.parse_args()
@@ -97,6 +100,9 @@ def main():
     from jaxrobust import montecarlo, scenario
 
     scopes = add_scopes(jax)
+    # Trace points as often as in the runs users make (about 200 per run, every 5 steps
+    # at 1 s and 1 ms), not every step of this short horizon.
+    montecarlo.TRACE_POINTS = max(1, args.steps // args.trace_every)
     scn = scenario.load(overrides={"simulation": {"duration": args.steps * 1e-3, "dt": 1e-3}})
     spec = montecarlo.command_spec(scn, 0.2)
     arrays = montecarlo.scenario_arrays(scn)
