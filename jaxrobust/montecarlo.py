@@ -151,10 +151,10 @@ def sample_function(scn: S.Scenario, spec: perturb.Spec, seed: int):
         res = ro.rollout(plant, model, a["gains"], a["traj"], dist, init, cfg,
                          scn.controller, key=v["noise_key"], noise=a["noise"],
                          obstacles=a["obstacles"])
-        # Theorem 1's m1, m2: M(q)'s extreme eigenvalues at the start and random configurations.
-        m1, m2 = uub.eigen_bounds(plant, model, init.q, seed)
+        # M(q) at the start and random configurations, for Theorem 1's m1, m2.
+        mass = uub.mass_samples(plant, model, init.q, seed)
         out = {f"m_{k}": x for k, x in res.metrics._asdict().items()}
-        out.update(status=res.status, m1=m1, m2=m2,
+        out.update(status=res.status, mass_matrices=mass,
                    trace_e_p=res.traces["e_p"], trace_e_eps=res.traces["e_eps"],
                    trace_z=res.traces["z"], trace_ratio29=res.traces["ratio29"],
                    **{f"trace_{k}": res.traces[k] for k in WORST_TRACES},
@@ -359,6 +359,9 @@ def run(scn: S.Scenario, spec: perturb.Spec, n_samples: int, seed: int, out, *,
         if not valid.all():
             part = {key: val if key.startswith("shard_worst_") else val[valid]
                     for key, val in part.items()}
+        # LAPACK on the host: 0.43 s per 4160 samples, where Jacobi in the program cost
+        # 3.6 s more compile (measured); a study would need 35,000 samples to gain.
+        part["m1"], part["m2"] = uub.eigen_bounds(part.pop("mass_matrices"))
         part["index"] = idx[valid]
         written[k] = keep_worst(part, cfg.stop_mask, chunk // nd)
         io.write_chunk(chunks_dir, k, written[k])

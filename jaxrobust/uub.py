@@ -14,8 +14,8 @@ eigenvalues of each plant's ``M(q)``). :func:`analyse` computes
 
 ``m1, m2`` are estimates, not certified bounds: per sample, the extreme eigenvalues
 of the plant's ``M`` at the start and :data:`N_RANDOM_CONFIGS` random configurations
-(:func:`mass_samples`, :func:`eigen_bounds`, in the Monte Carlo program). Nothing here
-writes files (:mod:`jaxrobust.report` does).
+(:func:`mass_samples`, in the Monte Carlo program; :func:`eigen_bounds`, on the
+host). Nothing here writes files (:mod:`jaxrobust.report` does).
 """
 
 from __future__ import annotations
@@ -24,7 +24,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxrobust import _linalg as la
 from jaxrobust import dynamics, stats
 from jaxrobust import rollout as ro
 
@@ -36,7 +35,9 @@ WORST_SHOWN = 6  # samples drawn against their bound(t) (closest to it first)
 def mass_samples(plant, model, q0, seed: int):
     """``M(q)`` of ``plant`` ``(N_RANDOM_CONFIGS + 1, n, n)`` at the start ``q0 (n,)`` and at
     :data:`N_RANDOM_CONFIGS` configurations uniform in ``model``'s joint box (the same for
-    every sample of ``seed``); traceable."""
+    every sample of ``seed``); traceable. Their eigenvalues are taken on the host
+    (:func:`eigen_bounds`): LAPACK's eigensolver inside the program deadlocked XLA:CPU
+    when two host devices ran it at once (jax 0.10.2)."""
     n, dtype = model.dof, q0.dtype
     key = jax.random.PRNGKey(seed + CONFIG_SEED_OFFSET)
     q_rand = model.q_min[None] + (model.q_max - model.q_min)[None] * jax.random.uniform(
@@ -45,15 +46,11 @@ def mass_samples(plant, model, q0, seed: int):
     return jax.vmap(lambda q: dynamics.mass_matrix(plant, q))(qs)
 
 
-def eigen_bounds(plant, model, q0, seed: int):
-    """``(m1, m2)``: ``min_q lambda_min(M(q))`` and ``max_q lambda_max(M(q))`` over
-    :func:`mass_samples`; traceable, so the Monte Carlo program returns two scalars per
-    sample instead of its ``65 n^2`` matrix entries. The eigenvalues are Jacobi's
-    (:func:`jaxrobust._linalg.eigvalsh_jacobi`, round-off from LAPACK's, tested); LAPACK's
-    eigensolver inside the program deadlocked XLA:CPU when two host devices ran it at
-    once (jax 0.10.2)."""
-    eig = jax.vmap(la.eigvalsh_jacobi)(mass_samples(plant, model, q0, seed))
-    return jnp.min(eig), jnp.max(eig)
+def eigen_bounds(mass):
+    """``m1 = min_q lambda_min(M(q))``, ``m2 = max_q lambda_max(M(q))`` per sample, from
+    ``mass (samples, configs, n, n)`` (NumPy's LAPACK, on the host)."""
+    eig = np.linalg.eigvalsh(mass)
+    return eig[..., 0].min(axis=-1), eig[..., -1].max(axis=-1)
 
 
 def claim(mask, sub, covers: str) -> dict:

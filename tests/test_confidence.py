@@ -1,7 +1,6 @@
 """Honest confidence in the Monte Carlo analysis: stopped samples are failures, the bound is
 checked pointwise, every fraction has an interval. Data built by hand: no rollout, no compile."""
 
-import dataclasses
 import json
 
 import numpy as np
@@ -154,19 +153,6 @@ def test_spearman_permutation_p_values_match_exact_enumeration():
     # The same seed gives the same p-values (per-block seeds: any thread count).
     assert np.array_equal(stats.spearman_test(x, y, permutations=40_000, seed=5)["p_value"],
                           t["p_value"])
-
-
-def test_eigen_bounds_in_the_program_equal_lapack_on_the_mass_samples(scn):
-    # m1, m2 come from the Monte Carlo program's Jacobi eigenvalues; LAPACK on the same
-    # 65 mass matrices is the oracle.
-    import jax
-    plant = dataclasses.replace(scn.model, mass=scn.model.mass * 1.1)
-    M = np.asarray(jax.jit(lambda p: uub.mass_samples(p, scn.model, scn.init.q, 3))(plant))
-    m1, m2 = jax.jit(lambda p: uub.eigen_bounds(p, scn.model, scn.init.q, 3))(plant)
-    eig = np.linalg.eigvalsh(M)
-    assert M.shape == (uub.N_RANDOM_CONFIGS + 1, 6, 6)
-    assert float(m1) == pytest.approx(eig[:, 0].min(), rel=1e-13)
-    assert float(m2) == pytest.approx(eig[:, -1].max(), rel=1e-13)
 
 
 def test_scenario_epsilon_with_discarded_samples():
