@@ -6,10 +6,13 @@ once with 4160 samples, each in a fresh process, and reports
 
 * the *marginal* rate ``(4160 - 64) x 1000 / (wall(4160) - wall(64))`` sample-steps/s:
   what one more sample costs, with start-up, compile and report writing cancelled;
+  both runs compile cold, each filling an empty persistent compilation cache of its
+  own. Their compiles differ by a few seconds from run to run (the two chunk sizes are
+  two programs), which swamps the ~12 s of rollouts between them, so two more figures
+  are printed: the same difference between *reruns* of both, whose programs come from
+  those caches (as when a user repeats a study), and the cold runs' wall less their
+  compile;
 * the engine's own figures from each run's ``summary.json`` (compile and run time);
-  both runs compile cold (the first fills an empty persistent compilation cache, the
-  second has it off), and a third run repeats the first with its programs loaded from
-  that cache;
 * the peers of :mod:`peers` (a NumPy closed loop and Pinocchio + NumPy, one sample at a
   time, each first checked to agree with the JAX rollout), measured in the same run.
 
@@ -65,24 +68,33 @@ def main():
     extra = args.extra.split()
     steps = int(round(args.duration / args.dt))
     runs = []
+    reruns = []
     with tempfile.TemporaryDirectory() as tmp:
-        cache = Path(tmp) / "xla-cache"  # empty: the first run compiles cold and fills it
-        for n, c in zip(args.samples, (cache, "off"), strict=True):
+        # One empty cache per sample count: each first run compiles cold and fills its own.
+        caches = [Path(tmp) / f"xla-cache-{n}" for n in args.samples]
+        for n, c in zip(args.samples, caches, strict=True):
             print(f"[montecarlo --samples {n}] ...", flush=True)
             runs.append(run_cli(n, args.duration, args.dt, extra, Path(tmp) / f"mc{n}", c))
-        # A rerun, as a user repeats a study: its programs come from that cache.
-        n = args.samples[0]
-        print(f"[montecarlo --samples {n}, rerun from the compilation cache] ...", flush=True)
-        rerun = run_cli(n, args.duration, args.dt, extra, Path(tmp) / "rerun", cache)
-    (a, b) = runs
+        # Reruns, as a user repeats a study: their programs come from those caches, so
+        # their difference is what the samples cost, with no compile-time noise in it.
+        for n, c in zip(args.samples, caches, strict=True):
+            print(f"[montecarlo --samples {n}, rerun from the compilation cache] ...",
+                  flush=True)
+            reruns.append(run_cli(n, args.duration, args.dt, extra, Path(tmp) / f"re{n}", c))
+    (a, b), (ra, rb) = runs, reruns
     marginal = (b["samples"] - a["samples"]) * steps / (b["wall_s"] - a["wall_s"])
     engine = (b["samples"] - a["samples"]) * steps / (b["run_s"] - a["run_s"])
+    cached = (b["samples"] - a["samples"]) * steps / (rb["wall_s"] - ra["wall_s"])
+    no_compile = (b["samples"] - a["samples"]) * steps / (
+        (b["wall_s"] - b["compile_s"]) - (a["wall_s"] - a["compile_s"]))
     report = dict(
         machine=dict(cpu=platform.processor() or platform.machine(), cores=os.cpu_count(),
                      python=platform.python_version(), xla_flags=os.environ.get("XLA_FLAGS", ""),
                      load_start=os.getloadavg()),
         settings=dict(duration_s=args.duration, dt_s=args.dt, steps=steps, extra=args.extra),
-        runs=runs, rerun_from_cache=rerun, marginal_sample_steps_per_s=marginal,
+        runs=runs, reruns_from_cache=reruns, marginal_sample_steps_per_s=marginal,
+        marginal_from_cache_sample_steps_per_s=cached,
+        marginal_wall_less_compile_sample_steps_per_s=no_compile,
         engine_marginal_sample_steps_per_s=engine)
     if not args.no_peers:
         from throughput import peers
@@ -96,10 +108,13 @@ def main():
     for r in runs:
         print(f"| {r['samples']} | {r['wall_s']:.1f} | {r['compile_s']:.1f} | {r['run_s']:.1f} | "
               f"{r.get('sample_steps_per_s', float('nan')):,.0f} |")
-    print(f"| {rerun['samples']}, rerun from the compilation cache | {rerun['wall_s']:.1f} | "
-          f"{rerun['compile_s']:.1f} | {rerun['run_s']:.1f} | "
-          f"{rerun.get('sample_steps_per_s', float('nan')):,.0f} |")
-    print(f"\nmarginal (wall): {marginal:,.0f} sample-steps/s; engine (run time): {engine:,.0f}")
+    for r in reruns:
+        print(f"| {r['samples']}, rerun from the compilation cache | {r['wall_s']:.1f} | "
+              f"{r['compile_s']:.1f} | {r['run_s']:.1f} | "
+              f"{r.get('sample_steps_per_s', float('nan')):,.0f} |")
+    print(f"\nmarginal (wall, cold compiles): {marginal:,.0f} sample-steps/s; from the "
+          f"reruns' wall: {cached:,.0f}; wall less compile: {no_compile:,.0f}; engine (run "
+          f"time): {engine:,.0f}")
     for name, p in report.get("peers", {}).items():
         if "sample_steps_per_s" in p:
             print(f"peer {name}: {p['sample_steps_per_s']:,.0f} sample-steps/s "
