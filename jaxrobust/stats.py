@@ -171,16 +171,21 @@ def _permutation_exceedances(rx, ry, denom, rho, shared, permutations: int, seed
     own_y = np.flatnonzero(~shared.all(axis=1))  # responses with a pair outside `shared`
     own_x = np.flatnonzero(~shared.all(axis=0))
     rxT = np.ascontiguousarray(rx[own_x].T)
-    index = np.arange(n, dtype=np.min_scalar_type(max(n - 1, 0)))
     tol = np.abs(rho) * (1 - 1e-12)
+
+    def shuffled(values, b, m):
+        """``m`` reorderings of ``values (n,)``, block ``b``'s: the swaps depend on the
+        block's seed and ``n`` alone, so every call of a block reorders alike. Shuffling
+        float64 values in place is ~2x faster than shuffling an index and gathering."""
+        out = np.broadcast_to(values, (m, n)).copy()
+        return np.random.default_rng([seed, b]).permuted(out, axis=1, out=out)
 
     def block(b):
         m = min(PERMUTATION_BLOCK, permutations - b * PERMUTATION_BLOCK)
-        order = np.random.default_rng([seed, b]).permuted(np.broadcast_to(index, (m, n)), axis=1)
-        null = np.abs(c[order] @ c) / np.sum(c * c)  # (m,): |rho| of tie-free pairs
+        null = np.abs(shuffled(c, b, m) @ c) / np.sum(c * c)  # (m,): tie-free pairs' |rho|
         own = np.zeros((r, len(own_x)))
         for i in own_y:
-            rho_p = (ry[i][order] @ rxT) / denom[i, own_x]  # (m, k_own)
+            rho_p = (shuffled(ry[i], b, m) @ rxT) / denom[i, own_x]  # (m, k_own)
             own[i] = np.sum(np.abs(rho_p) >= tol[i, own_x], axis=0)
         return null, own
 
