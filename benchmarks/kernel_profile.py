@@ -36,11 +36,12 @@ sys.path.insert(0, str(HERE))
 from pieces import computations  # noqa: E402
 
 SCOPED = {  # module -> functions wrapped in a named scope of their own name
-    "controller": ("_kinematic_terms", "_reference_velocity", "_torque", "subtask_error"),
+    "controller": ("law", "_kinematic_terms", "_reference_velocity", "_torque",
+                   "subtask_error", "task_error_terms"),
     "dynamics": ("reference_torque_terms", "forward_dynamics_terms", "inertials",
                  "composite_mass_matrix", "friction_terms", "gravity_terms"),
     "kinematics": ("chain", "jacobian_columns"),
-    "quaternion": ("from_matrix_entries", "to_matrix_entries"),
+    "quaternion": ("from_matrix_entries", "to_matrix_entries", "derivative_entries"),
     "_linalg": ("cholesky", "cho_solve_list", "eigvalsh_sym", "gram_lower", "sincos"),
 }
 
@@ -86,7 +87,7 @@ def main():
     ap.add_argument("--trace-every", type=int, default=5,
                     help="steps per trace point (the health check's rate; 5 as in "
                          "mc_rate.py's 1 s runs, whatever --steps is)")
-    ap.add_argument("--depth", type=int, default=2, help="scopes per row")
+    ap.add_argument("--depth", type=int, default=3, help="scopes per row")
     ap.add_argument("--out", default=str(HERE / "results" / "kernel_profile.json"))
     args = ap.parse_args()
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
