@@ -163,11 +163,13 @@ def _permutation_exceedances(rx, ry, denom, rho, shared, permutations: int, seed
     """``#{|rho_perm| >= |rho|}`` ``(r, k)`` over ``permutations`` uniform reorderings of the
     samples, for :func:`spearman_test`: ``shared`` pairs from one statistic per
     permutation (the tie-free null), the others from their reordered ranks."""
-    import os
     from concurrent.futures import ThreadPoolExecutor
+
+    from jaxrobust.xla_setup import cores
 
     r, n = ry.shape
     c = np.arange(n) - (n - 1) / 2.0  # centred tie-free ranks
+    cc = np.sum(c * c)
     own_y = np.flatnonzero(~shared.all(axis=1))  # responses with a pair outside `shared`
     own_x = np.flatnonzero(~shared.all(axis=0))
     rxT = np.ascontiguousarray(rx[own_x].T)
@@ -182,7 +184,7 @@ def _permutation_exceedances(rx, ry, denom, rho, shared, permutations: int, seed
 
     def block(b):
         m = min(PERMUTATION_BLOCK, permutations - b * PERMUTATION_BLOCK)
-        null = np.abs(shuffled(c, b, m) @ c) / np.sum(c * c)  # (m,): tie-free pairs' |rho|
+        null = np.abs(shuffled(c, b, m) @ c) / cc  # (m,): tie-free pairs' |rho|
         own = np.zeros((r, len(own_x)))
         for i in own_y:
             rho_p = (shuffled(ry[i], b, m) @ rxT) / denom[i, own_x]  # (m, k_own)
@@ -190,9 +192,7 @@ def _permutation_exceedances(rx, ry, denom, rho, shared, permutations: int, seed
         return null, own
 
     blocks = range(-(-permutations // PERMUTATION_BLOCK))
-    workers = min(len(blocks), len(os.sched_getaffinity(0))) if hasattr(
-        os, "sched_getaffinity") else min(len(blocks), os.cpu_count() or 1)
-    with ThreadPoolExecutor(max(1, workers)) as pool:  # NumPy's shuffle drops the GIL
+    with ThreadPoolExecutor(max(1, min(len(blocks), cores()))) as pool:  # shuffles drop the GIL
         parts = list(pool.map(block, blocks))
     null = np.sort(np.concatenate([p[0] for p in parts]))
     exceed = (len(null) - np.searchsorted(null, tol, side="left")).astype(float)
