@@ -30,8 +30,9 @@ The paper tuned (51) by hand. :func:`tune` makes that a repeatable optimisation:
   ``s_p = 1 mm``, ``s_o = 1e-3``, ``tau_s = 10 N m``, ``w_tau = 1e-3``, ``w_lim = 10``,
   ``w_ub = 0``, ``c = 0`` (mean), ``alpha = 0.9``, ``w_stiff = 100``, ``s_lim = 2.6``, no
   control rate (:class:`Objective`).
-* Gradients: reverse mode through the ``lax.scan`` rollout with the RK4 step under
-  ``jax.checkpoint`` (``RolloutConfig(checkpoint=True)``) so memory stays bounded,
+* Gradients: forward mode through the ``lax.scan`` rollout, one batch lane per
+  (sample, tuned entry) (:func:`sensitivities`, :func:`gradient_function`): exact, equal
+  to reverse mode to 1e-16, no backward pass, so memory does not grow with the horizon;
   ``optax.adam`` with a short linear warm-up and a cosine decay (:func:`schedule`) and
   global-norm clipping. Each batch is
   split over the local devices (:func:`batch_mesh`; the ``jaxrobust`` commands create
@@ -115,6 +116,22 @@ def masks(g: ctl.Gains, freeze=DEFAULT_FROZEN) -> Params:
     return Params(**m)
 
 
+def tuned_count(gains, freeze=DEFAULT_FROZEN) -> int:
+    """How many entries :func:`masks` ``(gains, freeze)`` tunes: the lanes per sample of
+    the tuner's gradient (:func:`gradient_function`). ``gains``: ``Gains`` or the
+    ``[gains]`` table of a resolved configuration; no JAX computation."""
+    get = gains.get if isinstance(gains, dict) else lambda f: getattr(gains, f)
+    count = 0
+    for f in FIELDS:
+        if f in freeze:
+            continue
+        size = int(np.size(get(f)))
+        if f == "rho":
+            size -= sum(f"rho{i}" in freeze for i in range(size))
+        count += size
+    return count
+
+
 def to_gains(p: Params, base: ctl.Gains, mask: Params) -> ctl.Gains:
     """The one map back from log space; frozen entries keep ``base``'s values exactly."""
     vals = {}
@@ -179,10 +196,10 @@ def stiffness_penalty(gains: ctl.Gains, lam_min, dt, obj: Objective):
 
 
 def over_samples(fn, mesh=None):
-    """``fn(gains, *sample_args)`` mapped over the leading (sample) axis of every argument
+    """``fn(shared, *sample_args)`` mapped over the leading (sample) axis of every argument
     but the first, which all samples share: ``jax.vmap``, and with a :func:`batch_mesh`,
-    the samples split over its ``"samples"`` devices by ``jax.shard_map``, ``gains``
-    replicated, so that reverse mode sums its cotangents over the devices."""
+    the samples split over its ``"samples"`` devices by ``jax.shard_map``, ``shared``
+    replicated (so that reverse mode would sum its cotangents over the devices)."""
     def mapped(gains, *args):
         f = jax.vmap(fn, in_axes=(None,) + (0,) * len(args))
         if mesh is None:
@@ -194,13 +211,9 @@ def over_samples(fn, mesh=None):
     return mapped
 
 
-def loss_function(scn: Scenario, base: ctl.Gains, mask: Params, obj: Objective,
-                  cfg: ro.RolloutConfig, mesh=None):
-    """``loss(params, batch) -> (loss, (J (B,), metrics, status))``. ``mesh``: a
-    :func:`batch_mesh` whose ``"samples"`` axis splits the batch over its devices
-    (``jax.shard_map``; XLA:CPU runs a program on about one core, as in
-    :mod:`jaxrobust.montecarlo`); the gains are replicated, and reverse mode sums
-    their cotangents over the devices. ``None``: one device."""
+def _sample_cost(scn: Scenario, obj: Objective, cfg: ro.RolloutConfig):
+    """``per_sample(gains, plant, dist, init, key) -> (J_i, metrics, status)``: one
+    sample's rollout and its tuning cost."""
     n = scn.model.dof
     duration = cfg.n_steps * cfg.dt
 
@@ -214,62 +227,173 @@ def loss_function(scn: Scenario, base: ctl.Gains, mask: Params, obj: Objective,
         return (sample_costs(res.metrics, res.status, obj, duration, n, cfg.stop_mask),
                 res.metrics, res.status)
 
+    return per_sample
+
+
+def _penalty_function(scn: Scenario, base: ctl.Gains, mask: Params, obj: Objective, dt):
+    """``p -> `` the stiffness penalty of the gains ``p`` stands for (no rollout)."""
     with jax.ensure_compile_time_eval():  # a constant, also when built inside a jit
         lam_min = min_inertia(scn)
+    # Keep the loop inside RK4's stability region: past it the simulated loop
+    # chatters and a lower cost is an artefact of dt, not a better controller.
+    return lambda p: stiffness_penalty(to_gains(p, base, mask), lam_min, dt, obj)
 
-    samples = over_samples(per_sample, mesh)
+
+def loss_function(scn: Scenario, base: ctl.Gains, mask: Params, obj: Objective,
+                  cfg: ro.RolloutConfig, mesh=None):
+    """``loss(params, batch) -> (loss, (J (B,), metrics, status))``. ``mesh``: a
+    :func:`batch_mesh` whose ``"samples"`` axis splits the batch over its devices
+    (``jax.shard_map``; XLA:CPU runs a program on about one core, as in
+    :mod:`jaxrobust.montecarlo`); the gains are replicated. ``None``: one device."""
+    samples = over_samples(_sample_cost(scn, obj, cfg), mesh)
+    penalty = _penalty_function(scn, base, mask, obj, cfg.dt)
 
     def loss(p: Params, batch: Batch):
         gains = to_gains(p, base, mask)
         J, m, status = samples(gains, batch.plants, batch.disturbances, batch.inits,
                                batch.keys)
-        # Keep the loop inside RK4's stability region: past it the simulated loop
-        # chatters and a lower cost is an artefact of dt, not a better controller.
-        pen = stiffness_penalty(gains, lam_min, cfg.dt, obj)
-        return aggregate(J, obj) + pen, (J, m, status)
+        return aggregate(J, obj) + penalty(p), (J, m, status)
 
     return loss
 
 
-def value_and_grad(loss, mask: Params):
-    """``(p, batch) -> ((loss, aux), grad)`` of ``loss`` w.r.t. the tuned entries of ``p``
-    (frozen entries get exactly 0): ``jax.value_and_grad``, reverse mode through the
-    ``lax.scan`` (the RK4 step under ``jax.checkpoint`` when the rollout config says so).
+def tangent_basis(mask: Params) -> Params:
+    """One unit tangent per tuned entry of ``mask`` (where it is 1), in the order of
+    ``Params``' fields and of each field's entries: leaves of shape ``(dim, *leaf)``."""
+    leaves, tdef = jax.tree_util.tree_flatten(mask)
+    where = [np.flatnonzero(np.ravel(np.asarray(m)) > 0) for m in leaves]
+    dim = int(sum(len(w) for w in where))
+    out, k = [], 0
+    for leaf, w in zip(leaves, where, strict=True):
+        t = np.zeros((dim, np.size(leaf)), np.asarray(leaf).dtype)
+        t[k + np.arange(len(w)), w] = 1.0
+        out.append(t.reshape(dim, *np.shape(leaf)))
+        k += len(w)
+    return jax.tree_util.tree_unflatten(tdef, out)
 
-    Reverse mode is the tuner's one gradient: forward-mode sensitivities of the same loss
-    (one ``jvp`` per tuned entry) cost 16x a forward pass against 6.3x (session 3, batch
-    8, ``benchmarks/RESULTS.md``). Forward mode stays where it pays:
-    :func:`gradient_vs_horizon`, whose one pass gives the derivative at every horizon.
-    """
+
+def sensitivities(per_sample, basis: Params, mesh=None):
+    """Forward-mode sensitivities with the tangents as batch lanes:
+    ``run(p, base, *batch) -> (out (B, ...), dout (B, dim, ...), aux (B, ...))`` for
+    ``per_sample(p, base, *sample) -> (out, aux)``, where ``dout[i, j]`` is the derivative
+    of sample ``i``'s ``out`` along ``basis``' tangent ``j`` (:func:`tangent_basis`).
+
+    Each (sample, tangent) pair is one lane: sample ``i``'s arguments repeated ``dim``
+    times, each copy under ``jax.jvp`` along its own unit tangent, all vmapped (and split
+    over the devices of ``mesh``, :func:`over_samples`). The rollouts are then the Monte
+    Carlo engine's structure-of-arrays code over ``B x dim`` lanes: long batch vectors,
+    no backward pass, no checkpointing, memory independent of the horizon. (Carrying the
+    tangents as a second vmapped axis, the primal run once per sample, compiled for 267
+    s and ran 57x a forward pass; ``lax.map`` over the tangents runs the program ``dim``
+    times. ``benchmarks/RESULTS.md``, session 11.)"""
+    dim = int(jax.tree_util.tree_leaves(basis)[0].shape[0])
+
+    def per_lane(shared, tangent, *sample):
+        p, base = shared
+        return jax.jvp(lambda q: per_sample(q, base, *sample), (p,), (tangent,),
+                       has_aux=True)
+
+    lanes = over_samples(per_lane, mesh)
+
+    def run(p, base, *batch):
+        size = int(np.shape(jax.tree_util.tree_leaves(batch)[0])[0])
+        dtype = jax.tree_util.tree_leaves(p)[0].dtype
+        rep = lambda tree: jax.tree_util.tree_map(lambda a: jnp.repeat(a, dim, axis=0), tree)
+        tangents = jax.tree_util.tree_map(
+            lambda t: jnp.tile(jnp.asarray(t, dtype), (size,) + (1,) * (t.ndim - 1)), basis)
+        out, dout, aux = lanes((p, base), tangents, *rep(batch))
+        split = lambda a: a.reshape(size, dim, *a.shape[1:])
+        first = lambda tree: jax.tree_util.tree_map(lambda a: split(a)[:, 0], tree)
+        return first(out), jax.tree_util.tree_map(split, dout), first(aux)
+
+    return run
+
+
+def along_basis(coef, basis: Params) -> Params:
+    """``sum_j coef[j] basis_j``: ``coef`` (dim, *rest) back to a ``Params`` whose leaves
+    have ``rest`` appended after their own shape (frozen entries exactly 0)."""
+    def one(b):
+        b = jnp.asarray(b, coef.dtype)
+        out = jnp.tensordot(coef, b, axes=([0], [0]))  # (*rest, *leaf)
+        rest = coef.ndim - 1
+        return jnp.moveaxis(out, tuple(range(rest)), tuple(range(b.ndim - 1, out.ndim)))
+    return jax.tree_util.tree_map(one, basis)
+
+
+def gradient_function(scn: Scenario, mask: Params, obj: Objective, cfg: ro.RolloutConfig,
+                      mesh=None):
+    """``(p, base, batch) -> ((loss, (J, metrics, status)), grad)``: the loss of
+    :func:`loss_function` and its gradient w.r.t. the tuned entries of ``p`` (``mask``;
+    frozen entries get exactly 0), by forward mode with one lane per (sample, tuned
+    entry) (:func:`sensitivities`). The gradient is ``sum_i dL/dJ_i dJ_i/dp`` (the
+    aggregate's own gradient, mean or CVaR, w.r.t. the per-sample costs) plus the
+    stiffness penalty's. Equal to the reverse-mode gradient it replaced to 1e-16, at the
+    same run time and half the compile (``benchmarks/RESULTS.md``, session 11)."""
+    basis = tangent_basis(mask)
+    if int(jax.tree_util.tree_leaves(basis)[0].shape[0]) == 0:
+        raise ConfigError("freeze: every gain is frozen; nothing to tune")
+    cost = _sample_cost(scn, obj, cfg)
+
+    def per_sample(p, base, plant, dist, init, key):
+        J, m, status = cost(to_gains(p, base, mask), plant, dist, init, key)
+        return J, (m, status)
+
+    run = sensitivities(per_sample, basis, mesh)
+
+    def value_and_grad(p: Params, base: ctl.Gains, batch: Batch):
+        J, dJ, (m, status) = run(p, base, batch.plants, batch.disturbances, batch.inits,
+                                 batch.keys)
+        agg, w = jax.value_and_grad(lambda J_: aggregate(J_, obj))(J)
+        pen, g_pen = jax.value_and_grad(_penalty_function(scn, base, mask, obj, cfg.dt))(p)
+        g = along_basis(w @ dJ, basis)  # w @ dJ: the loss' derivative along each tangent
+        g = jax.tree_util.tree_map(lambda a, b, mk: (a + b) * mk, g, g_pen, mask)
+        return (agg + pen, (J, m, status)), g
+
+    return value_and_grad
+
+
+def value_and_grad(loss, mask: Params):
+    """``(p, batch) -> ((loss, aux), grad)`` of ``loss`` (:func:`loss_function`) w.r.t. the
+    tuned entries of ``p`` (frozen entries get exactly 0) by reverse mode:
+    ``jax.value_and_grad`` through the ``lax.scan`` (the RK4 step under
+    ``jax.checkpoint`` when the rollout config says so).
+
+    Not the tuner's gradient: :func:`gradient_function` (forward mode, the tangents as
+    batch lanes) gives the same gradient to 1e-16 in the same run time at the tuner's
+    batch of 16, with half the compile (``benchmarks/RESULTS.md``, session 11).
+    ``benchmarks/gradients.py`` times this one beside it."""
     def vg(p, batch):
         out, g = jax.value_and_grad(loss, has_aux=True)(p, batch)
         return out, jax.tree_util.tree_map(lambda a, m: a * m, g, mask)
     return vg
 
 
-PROGRAM_KINDS = ("loss", "reverse")
+PROGRAM_KINDS = ("loss", "gradient")
 _PROGRAMS: dict = {}
 
 
-def program(kind: str, scn: Scenario, obj: Objective, cfg: ro.RolloutConfig, batch: Batch):
+def program(kind: str, scn: Scenario, obj: Objective, cfg: ro.RolloutConfig, batch: Batch,
+            mask: Params | None = None):
     """A compiled tuning program, built once per (kind, scenario, objective, rollout
-    config, batch size) and shared by :func:`tune`, :func:`random_search`,
+    config, batch size[, mask]) and shared by :func:`tune`, :func:`random_search`,
     :func:`evaluate` and the tests:
 
     * ``"loss"``: ``f(p, base, mask, batch) -> (loss, (J, metrics, status))``;
-    * ``"reverse"``: ``f(p, base, mask, batch) -> ((loss, aux), grad)`` by reverse mode
-      (the RK4 step checkpointed if ``cfg.checkpoint``).
+    * ``"gradient"``: ``f(p, base, mask, batch) -> ((loss, aux), grad)`` by forward mode,
+      the tangents as batch lanes (:func:`gradient_function`), for the tuned entries of
+      ``mask`` (default: :func:`masks` of the scenario's gains): one lane per sample and
+      tuned entry, so the program is built for that mask and refuses another.
 
-    The base gains and the mask are arguments: evaluating other gains, or freezing other
-    parameters, reuses the program.
+    The base gains (and the loss program's mask) are arguments: evaluating other gains,
+    or freezing other parameters in the loss, reuses the program.
 
     The batch is split over :func:`batch_mesh` ``(batch size)``'s devices.
     """
-    return programs([(kind, scn, obj, cfg, batch)])[0]
+    return programs([(kind, scn, obj, cfg, batch, mask)])[0]
 
 
 def programs(requests) -> list:
-    """:func:`program` for each ``(kind, scn, obj, cfg, batch)`` of ``requests``;
+    """:func:`program` for each ``(kind, scn, obj, cfg, batch[, mask])`` of ``requests``;
     those not built yet are traced one after another and compiled at the same time, one
     thread each (XLA compiles a program on one core: the tuner's gradient and validation
     programs then take the longer one's time, not the sum)."""
@@ -277,18 +401,22 @@ def programs(requests) -> list:
 
     keys, todo = [], {}
     with ThreadPoolExecutor(max(1, len(requests))) as pool:
-        for kind, scn, obj, cfg, batch in requests:
+        for kind, scn, obj, cfg, batch, *rest in requests:
             if kind not in PROGRAM_KINDS:
                 raise ConfigError(f"program kind {kind!r} is not allowed; expected one of "
                                   f"{PROGRAM_KINDS}")
-            if kind == "loss":
-                cfg = dataclasses.replace(cfg, checkpoint=False)  # no backward pass to bound
+            mask = None
+            if kind == "gradient":
+                mask = rest[0] if rest and rest[0] is not None else masks(scn.gains)
+            cfg = dataclasses.replace(cfg, checkpoint=False)  # no backward pass to bound
             size = int(np.shape(batch.keys)[0])
             mesh = batch_mesh(size)
-            key = (kind, content_key(scn), obj, cfg, size, mesh)
+            pattern = None if mask is None else tuple(
+                tuple(np.ravel(np.asarray(m)).tolist()) for m in jax.tree_util.tree_leaves(mask))
+            key = (kind, content_key(scn), obj, cfg, size, mesh, pattern)
             keys.append(key)
             if key not in _PROGRAMS and key not in todo:
-                lowered, wrap = _lower(kind, scn, obj, cfg, batch, mesh)
+                lowered, wrap = _lower(kind, scn, obj, cfg, batch, mesh, mask)
                 # compiles while the next request is traced
                 todo[key] = (pool.submit(lowered.compile), wrap)
         for key, (fut, wrap) in todo.items():
@@ -296,31 +424,44 @@ def programs(requests) -> list:
     return [_PROGRAMS[k] for k in keys]
 
 
-def _lower(kind, scn, obj, cfg, batch, mesh):
+def _lower(kind, scn, obj, cfg, batch, mesh, mask):
     """``(lowered, wrap)``: the program of :func:`programs`, lowered, and what makes the
     callable from its compiled form."""
-    if kind == "reverse":
+    if kind == "gradient":
+        vg = gradient_function(scn, mask, obj, cfg, mesh)
+        built = [np.asarray(m) for m in jax.tree_util.tree_leaves(mask)]
+
         def f(p, base, mask_, b):
-            return value_and_grad(loss_function(scn, base, mask_, obj, cfg, mesh), mask_)(p, b)
+            del mask_  # the lanes are this program's mask's (checked by ``run``)
+            return vg(p, base, b)
     else:
         def f(p, base, mask_, b):
             return loss_function(scn, base, mask_, obj, cfg, mesh)(p, b)
 
-    args = (from_gains(scn.gains), scn.gains, masks(scn.gains), batch)
-    if mesh is None:
-        return jax.jit(f).lower(*args), lambda compiled: compiled
-    from jax.sharding import NamedSharding, PartitionSpec
-    whole = NamedSharding(mesh, PartitionSpec())
-    split = NamedSharding(mesh, PartitionSpec("samples"))
-    shardings = (whole, whole, whole, jax.tree_util.tree_map(lambda _: split, batch))
+    args = (from_gains(scn.gains), scn.gains, masks(scn.gains) if mask is None else mask,
+            batch)
+    shardings = None
+    if mesh is not None:
+        from jax.sharding import NamedSharding, PartitionSpec
+        whole = NamedSharding(mesh, PartitionSpec())
+        split = NamedSharding(mesh, PartitionSpec("samples"))
+        shardings = (whole, whole, whole, jax.tree_util.tree_map(lambda _: split, batch))
 
     def wrap(compiled):
-        def run(*a):  # the arguments onto the program's devices (a no-op once there)
-            return compiled(*jax.device_put(a, shardings))
-        run.compiled = compiled  # as the one-device program is: its memory_analysis() etc.
+        def run(p, base, mask_, b):
+            if kind == "gradient" and not all(
+                    np.array_equal(np.asarray(m), w)
+                    for m, w in zip(jax.tree_util.tree_leaves(mask_), built, strict=True)):
+                raise ValueError("this gradient program was built for another mask; "
+                                 "ask tune.program for one with this mask")
+            a = (p, base, mask_, b)
+            # the arguments onto the program's devices (a no-op once there)
+            return compiled(*(a if shardings is None else jax.device_put(a, shardings)))
+        run.compiled = compiled  # its memory_analysis() etc.
         return run
 
-    return jax.jit(f, in_shardings=shardings).lower(*args), wrap
+    jitted = jax.jit(f) if shardings is None else jax.jit(f, in_shardings=shardings)
+    return jitted.lower(*args), wrap
 
 
 def batch_mesh(size: int):
@@ -335,88 +476,55 @@ def batch_mesh(size: int):
     return Mesh(np.asarray(devices[:d]), ("samples",))
 
 
-def forward_jacobian(f, p: Params, mask: Params):
-    """``(f(p), df/dp, aux)`` for ``f(p) -> (value, aux)`` by forward mode: one ``jvp``
-    per tuned entry of ``p`` (where ``mask`` is 1), one after another. ``df/dp`` is a ``Params``
-    whose leaves have ``value``'s shape appended after their own; frozen entries are 0."""
-    leaves, tdef = jax.tree_util.tree_flatten(mask)
-    where = [np.flatnonzero(np.ravel(np.asarray(m)) > 0) for m in leaves]
-    dim = int(sum(len(w) for w in where))
-    p_leaves = jax.tree_util.tree_leaves(p)
-    dtype = p_leaves[0].dtype
-
-    def tangent(v):  # v (dim, *rest) -> Params with leaves (*leaf.shape, *rest)
-        out, k = [], 0
-        rest = v.shape[1:]
-        for leaf, w in zip(p_leaves, where, strict=True):
-            t = jnp.zeros((leaf.size, *rest), dtype)
-            if len(w):
-                t = t.at[w].set(v[k:k + len(w)])
-            out.append(t.reshape(*leaf.shape, *rest))
-            k += len(w)
-        return jax.tree_util.tree_unflatten(tdef, out)
-
-    def directional(v):
-        return jax.jvp(f, (p,), (tangent(v),), has_aux=True)
-
-    # One directional derivative after another (``lax.map``): the same program runs
-    # ``dim`` times. Carrying the tangents together (``vmap`` over the basis, the primal
-    # run once) made XLA:CPU's compile of the scalar-level rollout exceed 20 GB.
-    value, dvalue, aux = jax.lax.map(directional, jnp.eye(dim, dtype=dtype))
-    first = lambda tree: jax.tree_util.tree_map(lambda a: a[0], tree)
-    return first(value), tangent(dvalue), first(aux)
-
-
-def horizon_cost_function(scn: Scenario, spec: perturb.Spec, *, seed: int = 0,
-                          size: int = 2, freeze=DEFAULT_FROZEN, obj: Objective = Objective()):
-    """``(f, mask)``: ``f(p) -> (J(h) (K,), h (K,))``, the integral part of the tuning cost
-    (:func:`integral_cost`: tracking + torque) over ``[0, h]`` for every trace time ``h``
-    of the scenario's rollout, averaged over ``size`` samples of the draws of ``seed``;
-    ``p`` is in log space with the scenario's gains as the base."""
+def horizon_cost_function(scn: Scenario, *, obj: Objective = Objective()):
+    """``per_sample(p, base, mask, plant, dist, init, key) -> (J(h) (K,), h (K,))``: the
+    integral part of the tuning cost (:func:`integral_cost`: tracking + torque) of one
+    sample over ``[0, h]`` for every trace time ``h`` of the scenario's rollout; ``p`` in
+    log space over the gains ``base``."""
     cfg = dataclasses.replace(scn.rollout, traces="scalars", checkpoint=False)
-    base = scn.gains
-    mask = masks(base, freeze)
-    b = make_batch(scn, spec, seed, size)
     n = scn.model.dof
 
-    def f(p):
-        g = to_gains(p, base, mask)
+    def per_sample(p, base, mask, plant, dist, init, key):
+        res = ro.rollout(plant, scn.model, to_gains(p, base, mask), scn.trajectory, dist,
+                         init, cfg, scn.controller, key=key, noise=scn.noise,
+                         obstacles=scn.obstacles)
+        tr = res.traces
+        h = tr["t"] + cfg.dt
+        return integral_cost(tr["cost_p"], tr["cost_o"], tr["cost_tau"], h, obj, n), h
 
-        def one(plant, dist, init, key):
-            res = ro.rollout(plant, scn.model, g, scn.trajectory, dist, init, cfg,
-                             scn.controller, key=key, noise=scn.noise, obstacles=scn.obstacles)
-            tr = res.traces
-            h = tr["t"] + cfg.dt
-            return integral_cost(tr["cost_p"], tr["cost_o"], tr["cost_tau"], h, obj, n), h
-
-        J, h = jax.vmap(one)(b.plants, b.disturbances, b.inits, b.keys)
-        return jnp.mean(J, axis=0), h[0]
-
-    return f, mask
+    return per_sample
 
 
 def gradient_vs_horizon(scn: Scenario, spec: perturb.Spec, gains: dict, *, seed: int = 0,
                         size: int = 2, freeze=DEFAULT_FROZEN,
                         obj: Objective = Objective()) -> dict:
     """The norm of ``d J(h) / d log-gains`` against the horizon ``h`` for every trace time
-    at once (forward-mode sensitivities of :func:`horizon_cost_function`), for each set of
-    ``gains`` (``{label: Gains}``; one compile for all of them).
+    at once (forward-mode sensitivities of :func:`horizon_cost_function`, averaged over
+    ``size`` samples of the draws of ``seed``), for each set of ``gains`` (``{label:
+    Gains}``; one compile for all of them).
 
     Through a stable closed loop it should level off as ``h`` grows; if it grows without
     bound, tune on shorter (truncated) windows. Per label: ``horizon_s``, ``cost``,
     ``grad_norm`` and ``grad`` (``{field: (*field shape, K)}``)."""
-    f, mask = horizon_cost_function(scn, spec, seed=seed, size=size, freeze=freeze, obj=obj)
+    mask = masks(scn.gains, freeze)
+    basis = tangent_basis(mask)
+    one = horizon_cost_function(scn, obj=obj)
+    per_sample = lambda p, base, *sample: one(p, base, mask, *sample)
+    run_lanes = sensitivities(per_sample, basis, batch_mesh(size))
+    b = make_batch(scn, spec, seed, size)
 
     @jax.jit
-    def run(p):
-        value, jac, h = forward_jacobian(f, p, mask)
+    def run(p, base):
+        J, dJ, h = run_lanes(p, base, b.plants, b.disturbances, b.inits, b.keys)
+        jac = along_basis(jnp.mean(dJ, axis=0), basis)  # leaves (*leaf, K)
         sq = sum(jnp.sum(x**2, axis=tuple(range(x.ndim - 1)))
                  for x in jax.tree_util.tree_leaves(jac))
-        return h, value, jnp.sqrt(sq), jac
+        return h[0], jnp.mean(J, axis=0), jnp.sqrt(sq), jac
 
     outp = {"samples": size, "seed": seed}
     for label, gl in gains.items():
-        h, value, gnorm, jac = run(from_gains(gl))
+        # log space about gl itself, so that the frozen entries are gl's
+        h, value, gnorm, jac = run(from_gains(gl), gl)
         outp[label] = {"horizon_s": np.asarray(h).tolist(), "cost": np.asarray(value).tolist(),
                        "grad_norm": np.asarray(gnorm).tolist(),
                        "grad": {k: np.asarray(getattr(jac, k)).tolist() for k in FIELDS}}
@@ -439,12 +547,12 @@ def tune(scn: Scenario, spec: perturb.Spec, *, iterations: int = 20, batch: int 
          freeze=DEFAULT_FROZEN, obj: Objective = Objective(), patience: int = 10,
          progress: bool = True) -> TuneResult:
     """Adam on the log-gains over a training batch, early-stopped on a validation batch.
-    The reverse-mode gradient (:func:`value_and_grad`, the RK4 step checkpointed) and the
-    validation loss are the shared :func:`program` s; the optimiser's update is a small
-    program of its own."""
+    The gradient (:func:`gradient_function`: forward mode, one lane per sample and tuned
+    entry) and the validation loss are the shared :func:`program` s; the optimiser's
+    update is a small program of its own."""
     if iterations < 1 or batch < 1:
         raise ConfigError("iterations and batch must be integers >= 1")
-    cfg = dataclasses.replace(scn.rollout, traces="none", checkpoint=True)
+    cfg = dataclasses.replace(scn.rollout, traces="none")
     base = scn.gains
     mask = masks(base, freeze)
     train = make_batch(scn, spec, seed, batch)
@@ -454,7 +562,8 @@ def tune(scn: Scenario, spec: perturb.Spec, *, iterations: int = 20, batch: int 
     p = from_gains(base)
     state = opt.init(p)
     t0 = time.perf_counter()
-    vg, val_loss = programs([("reverse", scn, obj, cfg, train), ("loss", scn, obj, cfg, val)])
+    vg, val_loss = programs([("gradient", scn, obj, cfg, train, mask),
+                              ("loss", scn, obj, cfg, val)])
 
     @jax.jit
     def update(p, state, g):

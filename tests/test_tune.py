@@ -18,8 +18,8 @@ OVERRIDES = {"simulation": {"duration": 0.1, "dt": 2.5e-4, "settle_time": 0.05},
 
 
 def _cfg(scn):
-    """The rollout the tuner runs (reverse mode: the RK4 step checkpointed)."""
-    return dataclasses.replace(scn.rollout, traces="none", checkpoint=True)
+    """The rollout the tuner runs."""
+    return dataclasses.replace(scn.rollout, traces="none")
 
 
 def _program(kind, scn, batch):
@@ -28,11 +28,11 @@ def _program(kind, scn, batch):
 
 
 @pytest.fixture(scope="module")
-def reverse_grad(setup):
-    """The tuner's reverse-mode ``((loss, aux), grad)`` at gains (51), compiled once (and
-    reused by the tuner's own run below)."""
+def lanes_grad(setup):
+    """The tuner's ``((loss, aux), grad)`` at gains (51) (forward mode, one lane per sample
+    and tuned gain), compiled once (and reused by the tuner's own run below)."""
     scn, _, mask, _, batch = setup
-    return _program("reverse", scn, batch)(tune.from_gains(scn.gains), scn.gains, mask, batch)
+    return _program("gradient", scn, batch)(tune.from_gains(scn.gains), scn.gains, mask, batch)
 
 
 @pytest.fixture(scope="module")
@@ -59,12 +59,20 @@ def test_log_map_round_trip_and_freezing(setup):
         tune.masks(scn.gains, ("K_x",))
 
 
-def test_gradient_matches_central_finite_differences(setup, reverse_grad):
+def test_gradient_matches_central_finite_differences(setup, lanes_grad):
     scn, _, mask, loss, batch = setup
     p = tune.from_gains(scn.gains)
     prog = _program("loss", scn, batch)
     f = lambda p: prog(p, scn.gains, mask, batch)[0]
-    g = reverse_grad[1]
+    (value, (J, _, status)), g = lanes_grad
+    # The gradient program's loss and per-sample costs are the loss program's.
+    v0, (J0, _, status0) = prog(p, scn.gains, mask, batch)
+    assert float(value) == pytest.approx(float(v0), rel=1e-13)
+    np.testing.assert_allclose(np.asarray(J), np.asarray(J0), rtol=1e-13)
+    np.testing.assert_array_equal(np.asarray(status), np.asarray(status0))
+    # Its lanes are its mask's: another mask is refused, not silently mis-differentiated.
+    with pytest.raises(ValueError, match="another mask"):
+        _program("gradient", scn, batch)(p, scn.gains, tune.masks(scn.gains, ("K_p",)), batch)
     # Frozen parameters get no gradient through the mask of to_gains.
     assert float(jnp.abs(g.rho[1])) == 0.0 and float(jnp.abs(g.k)) == 0.0
     h = 1e-5
@@ -76,6 +84,44 @@ def test_gradient_matches_central_finite_differences(setup, reverse_grad):
         fd = (float(up) - float(dn)) / (2 * h)
         ad = float(getattr(g, field)[idx] if idx is not None else getattr(g, field))
         assert ad == pytest.approx(fd, rel=2e-4, abs=1e-8 * max(1.0, abs(fd))), field
+
+
+def test_sensitivities_lanes_equal_the_jacobian_of_each_sample():
+    """``tune.sensitivities`` (one lane per sample and tuned entry) against ``jax.jacfwd``
+    of each sample's own function, on a smooth vector-valued per-sample function of every
+    gain field; frozen entries get exactly 0 back through ``along_basis``, the aux and the
+    primal come from the samples' own values, and ``tuned_count`` is the lane count."""
+    scn = S.load()
+    base = scn.gains
+    freeze = ("rho1", "k", "weights")
+    mask = tune.masks(base, freeze)
+    basis = tune.tangent_basis(mask)
+    dim = tune.tuned_count(base, freeze)
+    assert jax.tree_util.tree_leaves(basis)[0].shape[0] == dim == 15
+    rng = np.random.default_rng(1)
+    x, y = jnp.asarray(rng.normal(size=(3, 6))), jnp.asarray(rng.normal(size=(3, 3)))
+
+    def per_sample(p, base_, x, y):
+        g = tune.to_gains(p, base_, mask)
+        out = jnp.stack([jnp.sum(g.K_p * y**2) + jnp.sum(g.K_q * jnp.sin(x)),
+                         jnp.sum(jnp.log(g.K_o) * y) * g.eps + jnp.sum(g.rho * y) ** 2])
+        return out, {"s": jnp.sum(x)}
+
+    p = tune.from_gains(base)
+    out, dout, aux = jax.jit(tune.sensitivities(per_sample, basis))(p, base, x, y)
+    assert dout.shape == (3, dim, 2)
+    for i in range(3):
+        want, a = per_sample(p, base, x[i], y[i])
+        np.testing.assert_allclose(np.asarray(out[i]), np.asarray(want), rtol=1e-14)
+        assert float(aux["s"][i]) == float(a["s"])
+        jac = jax.jacfwd(lambda q, i=i: per_sample(q, base, x[i], y[i])[0])(p)  # (2, *leaf)
+        got = tune.along_basis(dout[i], basis)  # leaves (*leaf, 2)
+        for f in tune.FIELDS:
+            want_f = np.moveaxis(np.asarray(getattr(jac, f)), 0, -1) * np.asarray(
+                getattr(mask, f))[..., None]
+            np.testing.assert_allclose(np.asarray(getattr(got, f)), want_f, rtol=1e-13,
+                                       atol=1e-14, err_msg=f)
+        assert float(got.rho[1, 0]) == 0.0 and float(jnp.abs(got.k).sum()) == 0.0
 
 
 def test_gradient_vs_horizon_matches_finite_differences(setup):
@@ -172,7 +218,7 @@ def test_tuner_lowers_validation_loss_and_keeps_frozen(setup):
     # The tuner runs the shared programs: those of the gradient tests (the same scenario,
     # rollout, objective and batch size), so it compiles nothing of its own but
     # the optimiser's update.
-    _program("reverse", scn, batch), _program("loss", scn, batch)
+    _program("gradient", scn, batch), _program("loss", scn, batch)
     before = set(tune._PROGRAMS)
     res = tune.tune(scn, spec, iterations=4, batch=2, seed=0, lr=0.1, progress=False)
     assert set(tune._PROGRAMS) == before
