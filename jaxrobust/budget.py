@@ -8,7 +8,9 @@ state in the scan carry (constant memory), but three things grow with the settin
 * one trace interval's step indices: the inner scan runs over ``trace_every`` step
   numbers, materialised (with what XLA derives from them) per sample (so a Monte
   Carlo run, which stores about 200 trace points, needs ``n_steps / 200`` of them);
-* a reverse-mode gradient (``tune``, ``worstcase``: ``jax.checkpoint`` per step) stores
+* a reverse-mode gradient (``worstcase``, ``montecarlo --gradient-sensitivity``:
+  ``jax.checkpoint`` per step; the tuner's gradient is forward mode, one lane per sample
+  and tuned gain, with no stored carries) stores
   one loop state, :func:`carry_numbers`, per step and sample.
 
 :func:`rollout_bytes` adds these up (an estimate: XLA's temporaries come on top);

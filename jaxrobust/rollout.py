@@ -202,7 +202,7 @@ def _batch_anchor(dtype, *trees):
     reverse mode: its tangent is a real (not a symbolic) zero, so the carries have
     tangents from the first pass, and ``scan``'s fixed point on which carries are
     differentiated retraces the nested bodies fewer times (measured, same load: lowering
-    the tuner's reverse-mode gradient took 40 s, now 25 s). The value is
+    a reverse-mode gradient of the tuner's loss took 40 s, now 25 s). The value is
     ``+0`` whatever the inputs: non-finite ones select the constant."""
     s = jnp.zeros((), dtype)
     for leaf in jax.tree_util.tree_leaves(trees):
