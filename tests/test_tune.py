@@ -186,13 +186,22 @@ def test_batch_split_over_two_devices_gives_the_same_loss_and_gradient():
                                                              x, y, status)
             return jnp.mean(J) + 0.1 * jnp.max(aux["c2"]), (J, st)
 
+        def lane_sample(p, base_, x, y, s):  # the same cost, as tune.sensitivities maps it
+            c, aux, st = per_sample(tune.to_gains(p, base_, mask), x, y, s)
+            return c, (aux, st)
+
+        basis = tune.tangent_basis(mask)
         out = {}
         for name, m in (("one", None), ("two", mesh)):
             (v, (J, st)), g = jax.jit(jax.value_and_grad(lambda p: loss(p, m), has_aux=True))(
                 tune.from_gains(base))
+            c, dc, (_, st2) = jax.jit(tune.sensitivities(lane_sample, basis, m))(
+                tune.from_gains(base), base, x, y, status)
             out[name] = dict(loss=float(v), J=np.asarray(J).tolist(),
                              status=np.asarray(st).tolist(), devices=len(J.sharding.device_set),
-                             grad={k: np.asarray(getattr(g, k)).tolist() for k in tune.FIELDS})
+                             grad={k: np.asarray(getattr(g, k)).tolist() for k in tune.FIELDS},
+                             lanes_c=np.asarray(c).tolist(), lanes_dc=np.asarray(dc).tolist(),
+                             lanes_status=np.asarray(st2).tolist())
         print(json.dumps(out))
     """)
     env = dict(os.environ, XLA_FLAGS=os.environ.get("XLA_FLAGS", "")
@@ -209,6 +218,10 @@ def test_batch_split_over_two_devices_gives_the_same_loss_and_gradient():
     for k in tune.FIELDS:
         np.testing.assert_allclose(two["grad"][k], one["grad"][k], rtol=1e-13, atol=1e-15,
                                    err_msg=k)
+    # The lanes (one per sample and tuned entry) split over the devices as the samples do.
+    np.testing.assert_allclose(two["lanes_c"], one["J"], rtol=1e-14)
+    np.testing.assert_allclose(two["lanes_dc"], one["lanes_dc"], rtol=1e-13, atol=1e-15)
+    assert two["lanes_status"] == one["lanes_status"] == [0, 2, 0, 5]
     # The tuned fields get a gradient (a missing sum over devices would halve it).
     assert all(np.any(np.asarray(one["grad"][k]) != 0) for k in ("K_p", "K_o", "K_q", "eps"))
 
