@@ -575,10 +575,10 @@ def cmd_tune(args) -> int:
     check_args(args)
     conf = _resolve(args)
     test_size = max(args.batch, 16)
-    lanes = args.batch * tune.tuned_count(conf["gains"])  # the gradient's forward-mode lanes
+    dim = tune.tuned_count(conf["gains"])  # the gradient's forward-mode lanes per sample
     check_memory(args, conf, traces="none", trace_every=conf["simulation"]["trace_every"],
-                 batch=lanes, what=f"a training batch of {args.batch} x "
-                 f"{lanes // args.batch} tuned gains")
+                 batch=args.batch * dim, what=f"a training batch of {args.batch} x {dim} "
+                 "tuned gains")
     _mc_memory(args, conf, test_size, test_size)
     scn = _build(args, conf)
     spec = _spec(scn, args.uncertainty)

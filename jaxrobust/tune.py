@@ -100,36 +100,29 @@ def from_gains(g: ctl.Gains) -> Params:
                   jnp.log(k), jnp.log(w))
 
 
-def masks(g: ctl.Gains, freeze=DEFAULT_FROZEN) -> Params:
-    """1 where a parameter is tuned, 0 where frozen. Names: a field (``"K_q"``), or
-    ``"rho0"``, ``"rho1"``, ``"rho2"`` for one coefficient of ``rho``."""
+def masks(g, freeze=DEFAULT_FROZEN) -> Params:
+    """1 where a parameter is tuned, 0 where frozen (NumPy arrays of the gains' shapes and
+    dtypes). Names: a field (``"K_q"``), or ``"rho0"``, ``"rho1"``, ``"rho2"`` for one
+    coefficient of ``rho``. ``g``: ``Gains`` or the ``[gains]`` table of a resolved
+    configuration."""
     allowed = set(FIELDS) | {"rho0", "rho1", "rho2"}
     for f in freeze:
         if f not in allowed:
             raise ConfigError(f"freeze: unknown parameter {f!r}; allowed: {sorted(allowed)}")
-    m = {f: jnp.ones_like(getattr(g, f)) for f in FIELDS}
+    get = g.get if isinstance(g, dict) else lambda f: getattr(g, f)
+    m = {f: np.ones(np.shape(get(f)), getattr(get(f), "dtype", np.float64)) for f in FIELDS}
     for f in freeze:
         if f.startswith("rho") and len(f) == 4:
-            m["rho"] = m["rho"].at[int(f[3])].set(0.0)
+            m["rho"][int(f[3])] = 0.0
         else:
-            m[f] = jnp.zeros_like(m[f])
+            m[f] = np.zeros_like(m[f])
     return Params(**m)
 
 
 def tuned_count(gains, freeze=DEFAULT_FROZEN) -> int:
     """How many entries :func:`masks` ``(gains, freeze)`` tunes: the lanes per sample of
-    the tuner's gradient (:func:`gradient_function`). ``gains``: ``Gains`` or the
-    ``[gains]`` table of a resolved configuration; no JAX computation."""
-    get = gains.get if isinstance(gains, dict) else lambda f: getattr(gains, f)
-    count = 0
-    for f in FIELDS:
-        if f in freeze:
-            continue
-        size = int(np.size(get(f)))
-        if f == "rho":
-            size -= sum(f"rho{i}" in freeze for i in range(size))
-        count += size
-    return count
+    the tuner's gradient (:func:`gradient_function`)."""
+    return int(sum(np.sum(m) for m in masks(gains, freeze)))
 
 
 def to_gains(p: Params, base: ctl.Gains, mask: Params) -> ctl.Gains:
@@ -411,8 +404,7 @@ def programs(requests) -> list:
             cfg = dataclasses.replace(cfg, checkpoint=False)  # no backward pass to bound
             size = int(np.shape(batch.keys)[0])
             mesh = batch_mesh(size)
-            pattern = None if mask is None else tuple(
-                tuple(np.ravel(np.asarray(m)).tolist()) for m in jax.tree_util.tree_leaves(mask))
+            pattern = None if mask is None else _pattern(mask)
             key = (kind, content_key(scn), obj, cfg, size, mesh, pattern)
             keys.append(key)
             if key not in _PROGRAMS and key not in todo:
@@ -424,12 +416,17 @@ def programs(requests) -> list:
     return [_PROGRAMS[k] for k in keys]
 
 
+def _pattern(mask: Params) -> tuple:
+    """A mask as a hashable value: which entries it tunes (a gradient program's key)."""
+    return tuple(tuple(np.ravel(np.asarray(m)).tolist()) for m in jax.tree_util.tree_leaves(mask))
+
+
 def _lower(kind, scn, obj, cfg, batch, mesh, mask):
     """``(lowered, wrap)``: the program of :func:`programs`, lowered, and what makes the
     callable from its compiled form."""
     if kind == "gradient":
         vg = gradient_function(scn, mask, obj, cfg, mesh)
-        built = [np.asarray(m) for m in jax.tree_util.tree_leaves(mask)]
+        built = _pattern(mask)
 
         def f(p, base, mask_, b):
             del mask_  # the lanes are this program's mask's (checked by ``run``)
@@ -449,9 +446,7 @@ def _lower(kind, scn, obj, cfg, batch, mesh, mask):
 
     def wrap(compiled):
         def run(p, base, mask_, b):
-            if kind == "gradient" and not all(
-                    np.array_equal(np.asarray(m), w)
-                    for m, w in zip(jax.tree_util.tree_leaves(mask_), built, strict=True)):
+            if kind == "gradient" and _pattern(mask_) != built:
                 raise ValueError("this gradient program was built for another mask; "
                                  "ask tune.program for one with this mask")
             a = (p, base, mask_, b)
