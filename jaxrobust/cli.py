@@ -152,16 +152,15 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("tune", help="gradient tuning of the gains with optax")
     _common(s, "runs/tune", duration=(TUNE_DURATION, "each training rollout's, not the "
                                                     "scenario's"))
-    s.add_argument("--iterations", type=int, default=20,
-                   help="Adam iterations (default 20: with the default --lr 0.2, 26.5x lower "
-                        "held-out tracking cost than the gains (51); the whole command took "
-                        "9 min 44 s on 2 cores with --no-grad-diagnostic, "
-                        "benchmarks/RESULTS.md)")
+    s.add_argument("--iterations", type=int, default=5,
+                   help="Adam iterations (default 5: with the default --lr 0.6, ~24x lower "
+                        "held-out tracking cost than the gains (51) in under 3 min of tuning "
+                        "on 2 cores, benchmarks/RESULTS.md)")
     s.add_argument("--batch", type=int, default=16)
     s.add_argument("--uncertainty", type=float, default=0.2)
     s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--lr", type=float, default=0.2,
-                   help="Adam learning rate in log-gain space (default 0.2; Adam moves each "
+    s.add_argument("--lr", type=float, default=0.6,
+                   help="Adam learning rate in log-gain space (default 0.6; Adam moves each "
                         "log-gain by about lr per iteration, so iterations x lr bounds the change)")
     s.add_argument("--control-rate", type=float,
                    help="a sampled servo's rate, Hz: the tuned gains must keep its "

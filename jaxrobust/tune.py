@@ -33,8 +33,8 @@ The paper tuned (51) by hand. :func:`tune` makes that a repeatable optimisation:
 * Gradients: forward mode through the ``lax.scan`` rollout, one batch lane per
   (sample, tuned entry) (:func:`sensitivities`, :func:`gradient_function`): exact, equal
   to reverse mode to 1e-16, no backward pass, so memory does not grow with the horizon;
-  ``optax.adam`` with a short linear warm-up and a cosine decay (:func:`schedule`) and
-  global-norm clipping. Each batch is
+  ``optax.adam`` with a cosine decay (:func:`schedule`) and global-norm clipping, each
+  step projected back inside the stiffness region (:func:`project`). Each batch is
   split over the local devices (:func:`batch_mesh`; the ``jaxrobust`` commands create
   one XLA host device per core, :mod:`jaxrobust.xla_setup`), as the Monte Carlo splits
   its chunks. Early stopping on the validation batch; the final report is on the
@@ -186,6 +186,38 @@ def stiffness_penalty(gains: ctl.Gains, lam_min, dt, obj: Objective):
         pen = pen + obj.w_stiff * jnp.maximum(
             rate / (obj.control_rate * obj.zoh_limit) - 1.0, 0.0) ** 2
     return pen
+
+
+def rate_limit(dt, obj: Objective):
+    """The highest loop rate the tuner admits (1/s): ``s_lim / dt``, and with a control
+    rate ``f_c`` also ``s_zoh f_c`` (see the module docstring)."""
+    limit = obj.stiff_limit / dt
+    if obj.control_rate is not None:
+        limit = min(limit, obj.control_rate * obj.zoh_limit)
+    return limit
+
+
+def project(p: Params, base: ctl.Gains, mask: Params, lam_min, limit) -> Params:
+    """``p`` moved back inside the stiffness region ``robust_rate <= limit``
+    (:func:`rate_limit`) where it lies outside; unchanged inside.
+
+    The rate ``(rho0^2 / eps + max K_q) / lambda_min`` is scaled by ``c = limit / rate``
+    term by term, through the tuned entries only: ``rho0^2 / eps`` by ``c`` (shared
+    between ``log rho0`` and ``log eps`` when both are tuned), and every tuned ``K_q``
+    clipped at ``c max K_q``. With all of them tuned the result is on the boundary; with
+    some frozen it is as near as those allow, and the penalty does the rest. The tuner
+    applies it after each Adam step: the paper's gains sit at ``dt lambda = 2.52``, 3 %
+    inside the limit, so a first step of ``lr`` in every log-gain crossed it (validation
+    loss 0.12 -> 6.3 at lr 0.4) and the next steps were spent coming back."""
+    g = to_gains(p, base, mask)
+    logc = jnp.log(jnp.minimum(1.0, limit / robust_rate(g, lam_min)))
+    mr, me = mask.rho[0], mask.eps
+    share = jnp.maximum(mr + me, 1.0)  # 0 when both are frozen: nothing moves
+    rho = p.rho.at[0].add(mr * logc / (2.0 * share))
+    eps = p.eps - me * logc / share
+    cap = logc + jnp.log(jnp.max(g.K_q))
+    K_q = jnp.where(mask.K_q > 0, jnp.minimum(p.K_q, cap), p.K_q)
+    return p._replace(rho=rho, eps=eps, K_q=K_q)
 
 
 def over_samples(fn, mesh=None):
@@ -537,14 +569,18 @@ class TuneResult(NamedTuple):
     timing: dict
 
 
-def tune(scn: Scenario, spec: perturb.Spec, *, iterations: int = 20, batch: int = 16,
-         val_batch: int | None = None, seed: int = 0, lr: float = 0.2,
+def tune(scn: Scenario, spec: perturb.Spec, *, iterations: int = 5, batch: int = 16,
+         val_batch: int | None = None, seed: int = 0, lr: float = 0.6,
          freeze=DEFAULT_FROZEN, obj: Objective = Objective(), patience: int = 10,
          progress: bool = True) -> TuneResult:
     """Adam on the log-gains over a training batch, early-stopped on a validation batch.
     The gradient (:func:`gradient_function`: forward mode, one lane per sample and tuned
     entry) and the validation loss are the shared :func:`program` s; the optimiser's
-    update is a small program of its own."""
+    update, with :func:`project` after each step, is a small program of its own.
+
+    The defaults (5 iterations, ``lr`` 0.6) lowered the held-out test batch's tracking
+    cost ~24x below the gains (51) in under 3 minutes on the project's 2-core machine
+    (``benchmarks/RESULTS.md``, session 13)."""
     if iterations < 1 or batch < 1:
         raise ConfigError("iterations and batch must be integers >= 1")
     cfg = dataclasses.replace(scn.rollout, traces="none")
@@ -560,10 +596,13 @@ def tune(scn: Scenario, spec: perturb.Spec, *, iterations: int = 20, batch: int 
     vg, val_loss = programs([("gradient", scn, obj, cfg, train, mask),
                               ("loss", scn, obj, cfg, val)])
 
+    lam_min, limit = min_inertia(scn), rate_limit(cfg.dt, obj)
+
     @jax.jit
     def update(p, state, g):
         upd, state = opt.update(g, state, p)
-        return optax.apply_updates(p, upd), state, optax.tree.norm(g)
+        p = project(optax.apply_updates(p, upd), base, mask, lam_min, limit)
+        return p, state, optax.tree.norm(g)
 
     def train_step(p, state, batch):
         (value, _), g = vg(p, base, mask, batch)
@@ -605,20 +644,14 @@ def tune(scn: Scenario, spec: perturb.Spec, *, iterations: int = 20, batch: int 
                        "iterations_run": len(hist["train"])})
 
 
-WARMUP = 0.15  # the fraction of the iterations over which the learning rate ramps up
-
-
 def schedule(lr: float, iterations: int):
-    """The learning rate per iteration: a linear ramp from ``lr / 4`` to ``lr`` over the
-    first ``WARMUP`` of the iterations, then a cosine decay to ``lr / 10``. Without the
-    ramp, Adam's first steps (``lr`` in every log-gain at once) overshot: the validation
-    loss went 0.157 -> 38 -> 8.7 before it fell (``benchmarks/RESULTS.md``, session 7)."""
-    w = int(round(WARMUP * iterations))
-    if w < 1:
-        return optax.cosine_decay_schedule(lr, iterations, alpha=0.1)
-    return optax.join_schedules(
-        [optax.linear_schedule(lr / 4, lr, w),
-         optax.cosine_decay_schedule(lr, max(1, iterations - w), alpha=0.1)], [w])
+    """The learning rate per iteration: a cosine decay from ``lr`` to ``lr / 10``.
+
+    Sessions 7-11 ramped it up from ``lr / 4`` first, because Adam's first steps (``lr``
+    in every log-gain at once) overshot RK4's stability region (validation loss 0.157 ->
+    38 -> 8.7). Since :func:`project` keeps every step inside that region, the ramp only
+    cost iterations (``benchmarks/RESULTS.md``, session 13)."""
+    return optax.cosine_decay_schedule(lr, iterations, alpha=0.1)
 
 
 def _bar(total, enabled):

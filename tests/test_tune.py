@@ -244,6 +244,55 @@ def test_tuner_lowers_validation_loss_and_keeps_frozen(setup):
     import tomllib
     g = tomllib.loads(toml)["gains"]
     S.load(overrides={**OVERRIDES, "gains": g})
+    # Every step was projected inside RK4's region: dt x rate <= s_lim after each.
+    lam = stiffness.min_inertia(scn)
+    for gd in h["gains"]:
+        gi = dataclasses.replace(scn.gains, **{k: jnp.asarray(v) for k, v in gd.items()})
+        assert scn.rollout.dt * float(stiffness.robust_rate(gi, lam)) <= 2.6 * (1 + 1e-12)
+
+
+def test_projection_puts_the_rate_on_the_limit_through_the_tuned_entries_only():
+    scn = S.load()  # the paper's gains at dt = 2.5e-4: dt * rate = 2.52, inside
+    lam, dt = stiffness.min_inertia(scn), scn.rollout.dt
+    obj = tune.Objective()
+    limit = tune.rate_limit(dt, obj)
+    assert limit == obj.stiff_limit / dt
+    servo = dataclasses.replace(obj, control_rate=1e3)
+    assert tune.rate_limit(dt, servo) == 1e3 * obj.zoh_limit
+    rate = lambda p, mask: float(stiffness.robust_rate(tune.to_gains(p, scn.gains, mask), lam))
+    p0 = tune.from_gains(scn.gains)
+    # Inside: not a bit changes.
+    mask = tune.masks(scn.gains)
+    same = tune.project(p0, scn.gains, mask, lam, limit)
+    for a, b in zip(same, p0, strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # Outside (rho0 x 3, K_q x 2): back on the limit, through the tuned entries only.
+    out = p0._replace(rho=p0.rho.at[0].add(np.log(3.0)), K_q=p0.K_q + np.log(2.0))
+    assert rate(out, mask) > 5 * limit
+    for freeze, moved in ((tune.DEFAULT_FROZEN, ("rho", "eps", "K_q")),
+                          (tune.DEFAULT_FROZEN + ("eps",), ("rho", "K_q")),
+                          (tune.DEFAULT_FROZEN + ("rho0", "eps"), ("K_q",))):
+        m = tune.masks(scn.gains, freeze)
+        q = tune.project(out, scn.gains, m, lam, limit)
+        for f in tune.FIELDS:
+            a, b = np.asarray(getattr(q, f)), np.asarray(getattr(out, f))
+            if f not in moved:
+                np.testing.assert_array_equal(a, b, err_msg=f"{freeze}: {f}")
+            else:
+                assert np.all(a[np.asarray(getattr(m, f)) == 0] == b[np.asarray(getattr(m, f))
+                                                                       == 0]), f
+                assert np.any(a != b), f"{freeze}: {f} did not move"
+        if "rho" in moved:  # both terms scaled by limit / rate: exactly on the limit
+            assert rate(q, m) == pytest.approx(limit, rel=1e-12), freeze
+        else:  # rho0^2 / eps frozen: only the K_q term falls, by limit / rate
+            g_out, g_q = (tune.to_gains(x, scn.gains, m) for x in (out, q))
+            a = float(g_out.rho[0] ** 2 / g_out.eps)
+            c = limit / rate(out, m)
+            assert float(jnp.max(g_q.K_q)) == pytest.approx(c * float(jnp.max(g_out.K_q)),
+                                                            rel=1e-12)
+            assert rate(q, m) == pytest.approx((a + c * float(jnp.max(g_out.K_q))) / lam,
+                                               rel=1e-12)
+        assert float(np.max(np.asarray(q.K_q))) <= float(np.max(np.asarray(out.K_q)))
 
 
 def test_stiffness_penalty_zero_inside_rk4_region_and_pushes_rho_down():
