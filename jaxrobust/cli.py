@@ -153,9 +153,9 @@ def build_parser() -> argparse.ArgumentParser:
     _common(s, "runs/tune", duration=(TUNE_DURATION, "each training rollout's, not the "
                                                     "scenario's"))
     s.add_argument("--iterations", type=int, default=5,
-                   help="Adam iterations (default 5: with the default --lr 0.6, ~24x lower "
-                        "held-out tracking cost than the gains (51) in under 3 min of tuning "
-                        "on 2 cores, benchmarks/RESULTS.md)")
+                   help="Adam iterations (default 5: with the default --lr 0.6, 39.7x lower "
+                        "held-out tracking cost than the gains (51) after 3 min 22 s of "
+                        "tuning on 2 cores, compile included, benchmarks/RESULTS.md)")
     s.add_argument("--batch", type=int, default=16)
     s.add_argument("--uncertainty", type=float, default=0.2)
     s.add_argument("--seed", type=int, default=0)

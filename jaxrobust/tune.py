@@ -201,21 +201,43 @@ def project(p: Params, base: ctl.Gains, mask: Params, lam_min, limit) -> Params:
     """``p`` moved back inside the stiffness region ``robust_rate <= limit``
     (:func:`rate_limit`) where it lies outside; unchanged inside.
 
-    The rate ``(rho0^2 / eps + max K_q) / lambda_min`` is scaled by ``c = limit / rate``
-    term by term, through the tuned entries only: ``rho0^2 / eps`` by ``c`` (shared
-    between ``log rho0`` and ``log eps`` when both are tuned), and every tuned ``K_q``
-    clipped at ``c max K_q``. With all of them tuned the result is on the boundary; with
-    some frozen it is as near as those allow, and the penalty does the rest. The tuner
-    applies it after each Adam step: the paper's gains sit at ``dt lambda = 2.52``, 3 %
-    inside the limit, so a first step of ``lr`` in every log-gain crossed it (validation
-    loss 0.12 -> 6.3 at lr 0.4) and the next steps were spent coming back."""
+    In log space the rate is ``lambda = (A + B) / lambda_min`` with ``A = rho0^2 / eps``
+    and ``B = max K_q``; its gradient there, ``n = (2 A, -A, B) / (A + B)`` over
+    ``(log rho0, log eps, log max K_q)``, is the normal of the region's boundary. ``p``
+    moves along ``-n`` (its tuned entries only; a tuned ``K_q`` above the new maximum is
+    clipped to it) by the step that puts the rate on the limit, found by Newton's method
+    on the log rate (convex and decreasing along the step, so it converges from the
+    start without overshooting). Moving along the normal keeps the tangential part of
+    the optimiser's step: how the budget is shared between the robust term and ``K_q``
+    is the loss's choice, not the projection's. (Scaling both terms by ``limit / rate``
+    instead drove every ``K_q`` down to 17 within five steps while the robust term grew;
+    along the normal, the tuner raised ``K_q`` and reached 39.7x instead of 23.9x in the
+    same five steps, ``benchmarks/RESULTS.md``, session 13.)
+
+    The tuner applies it after each Adam step: the paper's gains sit at ``dt lambda =
+    2.52``, 3 % inside the limit, so a first step of ``lr`` in every log-gain crossed it
+    (validation loss 0.12 -> 6.3 at lr 0.4) and the next steps were spent coming back.
+    Where every term it could move is frozen it changes nothing, and the penalty of the
+    loss does the rest."""
     g = to_gains(p, base, mask)
-    logc = jnp.log(jnp.minimum(1.0, limit / robust_rate(g, lam_min)))
+    A, B = g.rho[0] ** 2 / g.eps, jnp.max(g.K_q)
+    S = A + B
     mr, me = mask.rho[0], mask.eps
-    share = jnp.maximum(mr + me, 1.0)  # 0 when both are frozen: nothing moves
-    rho = p.rho.at[0].add(mr * logc / (2.0 * share))
-    eps = p.eps - me * logc / share
-    cap = logc + jnp.log(jnp.max(g.K_q))
+    mk = jnp.asarray(mask.K_q)[jnp.argmax(g.K_q)]  # is the largest K_q tuned?
+    alpha, beta = (4.0 * mr + me) * A / S, mk * B / S  # -d log A / dt, -d log B / dt
+    target = jnp.log(limit * lam_min)
+
+    def newton(_, t):
+        a, b = A * jnp.exp(-alpha * t), B * jnp.exp(-beta * t)
+        f = jnp.log(a + b) - target
+        df = -(alpha * a + beta * b) / (a + b)
+        return jnp.where(df < 0, t - f / jnp.where(df < 0, df, -1.0), t)
+
+    t = jax.lax.fori_loop(0, 30, newton, jnp.zeros_like(S))
+    t = jnp.where(jnp.log(S) > target, t, 0.0)
+    rho = p.rho.at[0].add(-t * mr * 2.0 * A / S)
+    eps = p.eps + t * me * A / S
+    cap = jnp.log(B) - t * beta
     K_q = jnp.where(mask.K_q > 0, jnp.minimum(p.K_q, cap), p.K_q)
     return p._replace(rho=rho, eps=eps, K_q=K_q)
 
@@ -579,7 +601,7 @@ def tune(scn: Scenario, spec: perturb.Spec, *, iterations: int = 5, batch: int =
     update, with :func:`project` after each step, is a small program of its own.
 
     The defaults (5 iterations, ``lr`` 0.6) lowered the held-out test batch's tracking
-    cost ~24x below the gains (51) in under 3 minutes on the project's 2-core machine
+    cost 39.7x below the gains (51) in 3 min 22 s, compile included, on a 2-core machine
     (``benchmarks/RESULTS.md``, session 13)."""
     if iterations < 1 or batch < 1:
         raise ConfigError("iterations and batch must be integers >= 1")

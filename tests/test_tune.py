@@ -269,6 +269,8 @@ def test_projection_puts_the_rate_on_the_limit_through_the_tuned_entries_only():
     # Outside (rho0 x 3, K_q x 2): back on the limit, through the tuned entries only.
     out = p0._replace(rho=p0.rho.at[0].add(np.log(3.0)), K_q=p0.K_q + np.log(2.0))
     assert rate(out, mask) > 5 * limit
+    g_out = tune.to_gains(out, scn.gains, mask)
+    A, B = float(g_out.rho[0] ** 2 / g_out.eps), float(jnp.max(g_out.K_q))
     for freeze, moved in ((tune.DEFAULT_FROZEN, ("rho", "eps", "K_q")),
                           (tune.DEFAULT_FROZEN + ("eps",), ("rho", "K_q")),
                           (tune.DEFAULT_FROZEN + ("rho0", "eps"), ("K_q",))):
@@ -276,23 +278,26 @@ def test_projection_puts_the_rate_on_the_limit_through_the_tuned_entries_only():
         q = tune.project(out, scn.gains, m, lam, limit)
         for f in tune.FIELDS:
             a, b = np.asarray(getattr(q, f)), np.asarray(getattr(out, f))
-            if f not in moved:
-                np.testing.assert_array_equal(a, b, err_msg=f"{freeze}: {f}")
-            else:
-                assert np.all(a[np.asarray(getattr(m, f)) == 0] == b[np.asarray(getattr(m, f))
-                                                                       == 0]), f
-                assert np.any(a != b), f"{freeze}: {f} did not move"
-        if "rho" in moved:  # both terms scaled by limit / rate: exactly on the limit
-            assert rate(q, m) == pytest.approx(limit, rel=1e-12), freeze
-        else:  # rho0^2 / eps frozen: only the K_q term falls, by limit / rate
-            g_out, g_q = (tune.to_gains(x, scn.gains, m) for x in (out, q))
-            a = float(g_out.rho[0] ** 2 / g_out.eps)
-            c = limit / rate(out, m)
-            assert float(jnp.max(g_q.K_q)) == pytest.approx(c * float(jnp.max(g_out.K_q)),
-                                                            rel=1e-12)
-            assert rate(q, m) == pytest.approx((a + c * float(jnp.max(g_out.K_q))) / lam,
-                                               rel=1e-12)
-        assert float(np.max(np.asarray(q.K_q))) <= float(np.max(np.asarray(out.K_q)))
+            frozen = np.asarray(getattr(m, f)) == 0
+            np.testing.assert_array_equal(a[frozen], b[frozen], err_msg=f"{freeze}: {f}")
+            assert np.any(a != b) == (f in moved), f"{freeze}: {f}"
+        # On the limit (here every case can reach it: rho0^2 / eps alone is inside).
+        assert rate(q, m) == pytest.approx(limit, rel=1e-12), freeze
+        # Along the boundary's normal in log space, (2A, -A, B) / (A + B) over
+        # (log rho0, log eps, log max K_q), restricted to the tuned entries.
+        d_rho = float(q.rho[0] - out.rho[0])
+        d_eps = float(q.eps - out.eps)
+        d_kq = float(np.max(np.asarray(q.K_q)) - np.max(np.asarray(out.K_q)))
+        if "eps" in moved:
+            assert d_rho / d_eps == pytest.approx(-2.0, rel=1e-12)
+            assert d_kq / d_eps == pytest.approx(-B / A, rel=1e-12)
+        elif "rho" in moved:
+            assert d_kq / d_rho == pytest.approx(B / (2 * A), rel=1e-12)
+        # K_q: the entries above the new maximum clipped to it, the others untouched.
+        kq_q, kq_out = np.asarray(q.K_q), np.asarray(out.K_q)
+        below = kq_out < kq_q.max()
+        np.testing.assert_array_equal(kq_q[below], kq_out[below])
+        assert np.all(kq_q[~below] == kq_q.max())
 
 
 def test_stiffness_penalty_zero_inside_rk4_region_and_pushes_rho_down():
