@@ -217,8 +217,8 @@ def project(p: Params, base: ctl.Gains, mask: Params, lam_min, limit) -> Params:
     The tuner applies it after each Adam step: the paper's gains sit at ``dt lambda =
     2.52``, 3 % inside the limit, so a first step of ``lr`` in every log-gain crossed it
     (validation loss 0.12 -> 6.3 at lr 0.4) and the next steps were spent coming back.
-    Where every term it could move is frozen it changes nothing, and the penalty of the
-    loss does the rest."""
+    Where the frozen part of the rate alone is at or past the limit it changes nothing,
+    and the penalty of the loss does the rest."""
     g = to_gains(p, base, mask)
     A, B = g.rho[0] ** 2 / g.eps, jnp.max(g.K_q)
     S = A + B
@@ -234,7 +234,10 @@ def project(p: Params, base: ctl.Gains, mask: Params, lam_min, limit) -> Params:
         return jnp.where(df < 0, t - f / jnp.where(df < 0, df, -1.0), t)
 
     t = jax.lax.fori_loop(0, 30, newton, jnp.zeros_like(S))
-    t = jnp.where(jnp.log(S) > target, t, 0.0)
+    # Moved only where it is outside and the limit can be reached: the part of the rate
+    # that no tuned entry can lower must lie below it.
+    fixed = jnp.where(alpha > 0, 0.0, A) + jnp.where(beta > 0, 0.0, B)
+    t = jnp.where((jnp.log(S) > target) & (fixed < limit * lam_min), t, 0.0)
     rho = p.rho.at[0].add(-t * mr * 2.0 * A / S)
     eps = p.eps + t * me * A / S
     cap = jnp.log(B) - t * beta

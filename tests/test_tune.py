@@ -298,6 +298,13 @@ def test_projection_puts_the_rate_on_the_limit_through_the_tuned_entries_only():
         below = kq_out < kq_q.max()
         np.testing.assert_array_equal(kq_q[below], kq_out[below])
         assert np.all(kq_q[~below] == kq_q.max())
+    # Out of reach (the frozen rho0^2 / eps alone is past the limit): nothing moves.
+    stiff = dataclasses.replace(scn.gains, rho=scn.gains.rho * 3.0)
+    m = tune.masks(stiff, tune.DEFAULT_FROZEN + ("rho0", "eps"))
+    ps = tune.from_gains(stiff)
+    assert float(stiff.rho[0] ** 2 / stiff.eps) > limit * lam
+    for a, b in zip(tune.project(ps, stiff, m, lam, limit), ps, strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 def test_stiffness_penalty_zero_inside_rk4_region_and_pushes_rho_down():
