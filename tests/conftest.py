@@ -13,6 +13,14 @@ _FAST_FLAGS = {
     "xla_backend_optimization_level": "0",
     "xla_llvm_disable_expensive_passes": "true",
 }
+# One host device in the tests' own processes, pinned here: the commands' start-up
+# (cli.main -> xla_setup.configure_host) adds one device per core to XLA_FLAGS unless the
+# flags name a count, so an in-process cli.main call before the first computation gave the
+# rest of that worker two devices (other programs, other chunking: test_montecarlo's
+# resume check then failed after test_distributed in one process), and every subprocess
+# started after it inherited two. Tests that want two devices append
+# --xla_force_host_platform_device_count=2 to their subprocess' flags (the last one wins).
+_FAST_FLAGS["xla_force_host_platform_device_count"] = "1"
 _flags = os.environ.get("XLA_FLAGS", "")
 os.environ["XLA_FLAGS"] = " ".join(
     [_flags] + [f"--{k}={v}" for k, v in _FAST_FLAGS.items() if k not in _flags]).strip()

@@ -75,6 +75,17 @@ def test_compile_cache_folder_follows_the_environment(tmp_path):
     assert compile_cache_dir(home | {"JAX_COMPILATION_CACHE_DIR": "/j", CACHE_ENV: "/m"}) is None
 
 
+def test_commands_add_one_host_device_per_core_unless_the_flags_name_a_count():
+    from jaxrobust.xla_setup import configure_host, cores
+    env = {"XLA_FLAGS": "--xla_cpu_enable_fast_math=false"}
+    flags = configure_host(environ=env)
+    assert flags == env["XLA_FLAGS"] == (
+        f"--xla_cpu_enable_fast_math=false --xla_force_host_platform_device_count={cores()}")
+    assert configure_host(devices=3, environ={})[-2:] == "=3"
+    mine = {"XLA_FLAGS": "--xla_force_host_platform_device_count=1"}
+    assert configure_host(environ=mine) == "--xla_force_host_platform_device_count=1"
+
+
 def test_gradient_sensitivity_flag_is_checked_at_the_boundary(capsys, tmp_path, no_build):
     out = str(tmp_path / "o")
     _refused(capsys, ["montecarlo", "--gradient-sensitivity", "1", "--out", out],
