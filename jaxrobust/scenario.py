@@ -18,6 +18,7 @@ default disturbance is a sinusoid per joint (``[disturbance]``), a bounded
 from __future__ import annotations
 
 import copy
+import functools
 import hashlib
 import math
 from dataclasses import dataclass, replace
@@ -49,6 +50,7 @@ from jaxrobust.stiffness import (  # noqa: F401  (re-exported)
     robust_rate,
     stiffness,
 )
+from jaxrobust.xla_setup import FAST_COMPILE
 
 
 @dataclass(frozen=True)
@@ -147,6 +149,21 @@ def rollout_config(conf: dict) -> ro.RolloutConfig:
                             saturate=s["saturate"], sigma_min=s["sigma_min"])
 
 
+@functools.partial(jax.jit, static_argnames=("position_only",), compiler_options=FAST_COMPILE)
+def _inverse_from_starts(model: Robot, p0, R0, guesses, position_only: bool):
+    """:func:`jaxrobust.kinematics.inverse` from each row of ``guesses``: one program per
+    robot structure and task kind, shared by every scenario built in a process (the robot
+    is an argument, not a constant), and compiled for compile time
+    (:data:`jaxrobust.xla_setup.FAST_COMPILE`): it runs once per build. Measured on the
+    2-core AMD EPYC, 32 starts on the PUMA: lower 1.5 s, compile 1.9 s against 3.2 s with
+    the default flags, run 0.04 s against 0.015 s; a second build in the same process reuses
+    the program, where a jit of a fresh closure per build lowered it again and looked it up
+    in the compilation cache (1.6 s) or compiled it again (3.8 s without the cache)
+    (``benchmarks/RESULTS.md``, session 14)."""
+    return jax.vmap(lambda g: kinematics.inverse(model, p0, R0, g,
+                                                 position_only=position_only))(guesses)
+
+
 def _start_configuration(model: Robot, traj_conf: dict, init_conf: dict, task: str, dtype):
     """The start configuration: IK of the desired start pose (or the guess itself)."""
     q_guess = jnp.asarray(np.radians(init_conf["q_guess"]), dtype)
@@ -164,8 +181,7 @@ def _start_configuration(model: Robot, traj_conf: dict, init_conf: dict, task: s
         jax.vmap(lambda k: model.q_min + span * jax.random.uniform(k, q_guess.shape, dtype))(
             keys[15:]),
     ])
-    ik = jax.jit(jax.vmap(lambda g: kinematics.inverse(
-        model, p0, R0, g, position_only=(task == "position"))))(guesses)
+    ik = _inverse_from_starts(model, p0, R0, guesses, position_only=(task == "position"))
     ok = np.asarray(ik.success)
     if not ok.any():
         best = float(np.min(np.asarray(ik.position_error)))

@@ -135,6 +135,19 @@ def test_standard_reading_of_phi_d0_is_out_of_reach():
     assert "out of reach" in msg and "trajectory.phi_d0" in msg and "trajectory.center" in msg
 
 
+def test_scenarios_of_one_robot_share_the_start_ik_program(paper_scenario):
+    """The start configuration's IK is one compiled program per robot structure and task
+    kind, the robot an argument: a scenario with another trajectory, start and gains
+    reuses it (no retrace, no compile), and solves its own pose."""
+    before = S._inverse_from_starts._cache_size()
+    other = S.load(overrides={"trajectory": {"center": [0.35, 0.1, 0.4]},
+                              "gains": {"eps": 0.5}})
+    assert S._inverse_from_starts._cache_size() == before >= 1
+    p, _ = kinematics.forward(other.model, other.init.q)
+    assert np.max(np.abs(np.asarray(p) - np.asarray(other.trajectory.center))) < 1e-8
+    assert not np.allclose(np.asarray(other.init.q), np.asarray(paper_scenario.init.q))
+
+
 def test_unreachable_center_and_offset():
     with pytest.raises(S.ConfigError) as info:
         S.load(overrides={"trajectory": {"center": [1.5, 0.0, 0.3]}})
