@@ -151,8 +151,9 @@ def rollout_config(conf: dict) -> ro.RolloutConfig:
 
 @functools.partial(jax.jit, static_argnames=("position_only",), compiler_options=FAST_COMPILE)
 def _inverse_from_starts(model: Robot, p0, R0, guesses, position_only: bool):
-    """:func:`jaxrobust.kinematics.inverse` from each row of ``guesses``: one program per
-    robot structure and task kind, shared by every scenario built in a process (the robot
+    """:func:`jaxrobust.kinematics.inverse` from each row of ``guesses`` (the start pose's
+    search, and the offset start's one row): one program per robot structure, task kind
+    and row count, shared by every scenario built in a process (the robot
     is an argument, not a constant), and compiled for compile time
     (:data:`jaxrobust.xla_setup.FAST_COMPILE`): it runs once per build. Measured on the
     2-core AMD EPYC, 32 starts on the PUMA: lower 1.5 s, compile 1.9 s against 3.2 s with
@@ -253,12 +254,12 @@ def _offset_start(model, q0, init_c, task, dtype):
     axis = np.asarray(init_c["orientation_offset_axis"], np.float64)
     axis = axis / np.linalg.norm(axis)
     dR = quat.to_matrix(quat.from_axis_angle(jnp.asarray(axis, dtype), jnp.asarray(ang, dtype)))
-    ik = kinematics.inverse(model, p + jnp.asarray(dp, dtype), dR @ R, q0,
-                            position_only=(task == "position"))
-    if not bool(ik.success):
+    ik = _inverse_from_starts(model, p + jnp.asarray(dp, dtype), dR @ R, q0[None],
+                              position_only=(task == "position"))
+    if not bool(ik.success[0]):
         raise ConfigError("initial.position_offset / initial.orientation_offset_deg move the start "
                           "pose out of reach within the joint limits")
-    return ik.q
+    return ik.q[0]
 
 
 def load(path=None, robot: str | None = None, overrides: dict | None = None,
