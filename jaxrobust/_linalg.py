@@ -326,51 +326,84 @@ def _jacobi_rotation(app, aqq, apq, tiny):
 
 def eigvalsh_sym(A, sweeps: int | None = None):
     """Eigenvalues (unsorted) of a small symmetric matrix given as a nested list
-    ``A[i][j]`` of scalars (only ``j >= i`` is read), by cyclic Jacobi rotations.
+    ``A[i][j]`` of scalars (only ``j >= i`` is read), by Jacobi rotations in the
+    round-robin (parallel) order.
 
-    Each sweep zeroes every off-diagonal entry once; convergence is quadratic: the
-    default ``max(6, n)`` sweeps leave the eigenvalues at round-off for the 3x3 to 7x7
-    matrices used here (measured on 2,400 random, near-singular and near-repeated
-    matrices per size: relative error 1e-15 at 6 sweeps, 1e-10 at 5 for 7x7; tested
-    against LAPACK). Scalar-level, for the hot path: every entry is one batch
-    vector. Only the upper triangle is kept: the rotation ``(p, q)`` sets ``a_pq = 0``,
-    moves ``t a_pq`` between ``a_pp`` and ``a_qq`` and turns the other entries of rows
-    ``p`` and ``q`` (Rutishauser's form, Numerical Recipes 11.1); those ``2 n - 2``
-    values, and the rotation's ``(c, t)``, are materialised (every later rotation reads
-    them).
+    A sweep zeroes every off-diagonal entry once, in ``N - 1`` rounds of ``N / 2``
+    disjoint rotations (``N`` = ``n`` rounded up to even; an odd ``n`` gets a zero row and
+    column that no rotation moves, and its zero is left out of the result). Convergence is
+    quadratic, as for the cyclic order: the default ``max(6, n)`` sweeps leave the
+    eigenvalues at round-off for the 3x3 to 7x7 matrices used here (relative error 1e-15
+    at 6 sweeps, 8e-11 at 5 for 7x7; tested against LAPACK). Rotation ``(p, q)`` sets
+    ``a_pq = 0``, moves ``t a_pq`` between ``a_pp`` and ``a_qq`` and turns the entries of
+    rows ``p`` and ``q`` (Rutishauser's form, Numerical Recipes 11.1); an entry between two
+    pairs of a round is turned by both rotations.
+
+    The matrix is held by position, each round rotates the pairs of positions ``(0, 1),
+    (2, 3), ...`` and then moves the entries to new positions by one fixed permutation
+    (the circle method of a round-robin tournament), so every round is the same code: one
+    loop body of ``~n^2 / 2`` materialised values, run ``sweeps x (N - 1)`` times, instead
+    of every rotation written out (~240 compiled kernels for 6x6, ``benchmarks/RESULTS.md``,
+    session 15). Scalar-level, for the hot path: every entry is one batch vector.
     """
     n = len(A)
     sweeps = max(6, n) if sweeps is None else sweeps
+    N = n + (n % 2)
+    zero = jnp.zeros_like(A[0][0])
     tiny = jnp.finfo(jnp.result_type(A[0][0])).tiny
     key = lambda i, j: (i, j) if i < j else (j, i)
+    pairs = [(i, j) for i in range(N) for j in range(i + 1, N)]
+    # Circle slot k sits at position pos[k]: slots (j, N - 1 - j) form the pair (2j, 2j + 1).
+    pos = [0] * N
+    for j in range(N // 2):
+        pos[j], pos[N - 1 - j] = 2 * j, 2 * j + 1
+    # After a round slot 0 stays, slot k takes slot k - 1's entry, slot 1 slot N - 1's.
+    src = [0, N - 1] + list(range(1, N - 1))
+    perm = [0] * N  # new position -> old position
+    for k in range(N):
+        perm[pos[k]] = pos[src[k]]
 
-    def sweep(_, carry):
+    def round_(_, carry):
         d, u = list(carry[0]), dict(zip(pairs, carry[1], strict=True))
-        for p in range(n - 1):
-            for q in range(p + 1, n):
-                apq = u[(p, q)]
-                c, t = materialize(_jacobi_rotation(d[p], d[q], apq, tiny))
-                s = t * c
-                tau = s / (1.0 + c)
-                d[p], d[q] = d[p] - t * apq, d[q] + t * apq
-                u[(p, q)] = jnp.zeros_like(apq)
-                for r in range(n):
-                    if r in (p, q):
-                        continue
-                    arp, arq = u[key(r, p)], u[key(r, q)]
-                    u[key(r, p)] = arp - s * (arq + tau * arp)
-                    u[key(r, q)] = arq + s * (arp - tau * arq)
-                written = [key(r, x) for r in range(n) if r not in (p, q) for x in (p, q)]
-                vals = materialize(([d[p], d[q]], [u[k] for k in written]))
-                d[p], d[q] = vals[0]
-                u.update(zip(written, vals[1], strict=True))
-        return tuple(d), tuple(u[k] for k in pairs)
+        rot = []
+        for p in range(0, N, 2):
+            q = p + 1
+            apq = u[(p, q)]
+            c, t = materialize(_jacobi_rotation(d[p], d[q], apq, tiny))
+            s = t * c
+            rot.append((p, q, s, s / (1.0 + c)))
+            d[p], d[q] = d[p] - t * apq, d[q] + t * apq
+            u[(p, q)] = zero
+        for a, (p, q, s1, tau1) in enumerate(rot):
+            for r, s_, s2, tau2 in rot[a + 1:]:
+                # Rows p, q turned by this pair's rotation, then rows r, s_ by the other's.
+                new = {}
+                for x in (r, s_):
+                    axp, axq = u[key(x, p)], u[key(x, q)]
+                    new[(x, p)] = axp - s1 * (axq + tau1 * axp)
+                    new[(x, q)] = axq + s1 * (axp - tau1 * axq)
+                for y in (p, q):
+                    ary, asy = new[(r, y)], new[(s_, y)]
+                    u[key(r, y)] = ary - s2 * (asy + tau2 * ary)
+                    u[key(s_, y)] = asy + s2 * (ary - tau2 * asy)
+        d = materialize(d)
+        cross = [k for k in pairs if k[0] // 2 != k[1] // 2]  # the in-pair entries are 0
+        u.update(zip(cross, materialize([u[k] for k in cross]), strict=True))
+        d_new = tuple(d[perm[i]] for i in range(N))
+        u_new = tuple(u[key(perm[i], perm[j])] for i, j in pairs)
+        return d_new, u_new
 
-    pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
-    d0 = tuple(A[i][i] for i in range(n))
-    u0 = tuple(A[i][j] for i, j in pairs)
-    d, _ = jax.lax.fori_loop(0, sweeps, sweep, (d0, u0))
-    return list(d)
+    d0 = tuple(A[i][i] if i < n else zero for i in range(N))
+    u0 = tuple(A[i][j] if j < n else zero for i, j in pairs)
+    rounds = sweeps * (N - 1)
+    d, _ = jax.lax.fori_loop(0, rounds, round_, (d0, u0))
+    if N == n:
+        return list(d)
+    at = n  # where the padding's zero ends up
+    inv = {perm[i]: i for i in range(N)}
+    for _ in range(rounds):
+        at = inv[at]
+    return [d[i] for i in range(N) if i != at]
 
 
 def entries(x) -> list:

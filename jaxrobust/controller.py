@@ -181,7 +181,7 @@ class Law(NamedTuple):
     level (the closed loop's form, see :mod:`jaxrobust._linalg`): vectors are lists of
     scalars, ``cols`` the task
     Jacobian's ``n`` columns (``m``-tuples), ``factor`` the Cholesky factor of
-    ``J J^T + lambda^2 I``, ``chain`` the model's frames at ``q``."""
+    ``J J^T + lambda^2 I``, ``chain`` the model's frames at ``q``, ``inert`` its inertials."""
 
     tau: list  # n, N m
     e_p: tuple  # 3, m
@@ -195,10 +195,12 @@ class Law(NamedTuple):
     cols: list
     factor: list
     chain: kinematics.Chain
+    inert: dynamics.Inertials  # the model's, at ``chain``
 
 
 class Prepared(NamedTuple):
-    """The nominal model's constant parameters at scalar level (prepared once per rollout)."""
+    """The nominal model's constant parameters at scalar level. The rollout prepares them
+    inside its loop bodies, where each scalar is read in the fused loops that use it."""
 
     kin: kinematics.KinParams
     dyn: dynamics.DynParams
@@ -301,7 +303,7 @@ def law(model: Robot, prep: Prepared, gains: Gains, cfg: ControllerConfig, traj,
     rho = rho_q(gains, la.safe_norm_seq(r_q + err))
     tau = la.materialize(_torque(cfg, gains, dp, ch, inert, cols, e_p, e_phi, r_q, qd, qdd_r,
                                  W_hat, F, rho))
-    return Law(tau, e_p, e_phi, r_q, qd_r, qdd_r, W_hat, rho, g, cols, factor, ch)
+    return Law(tau, e_p, e_phi, r_q, qd_r, qdd_r, W_hat, rho, g, cols, factor, ch, inert)
 
 
 def _torque(cfg: ControllerConfig, gains: Gains, dp, ch, inert, cols, e_p, e_phi, r_q, qd,
@@ -374,8 +376,15 @@ def control(model: Robot, gains: Gains, cfg: ControllerConfig, traj, t, q, qd, p
 
 def lyapunov(model: Robot, cfg: ControllerConfig, q, r_q, e_p, e_phi):
     """``V = r_q^T M r_q / 2 + V_o`` of (35) with ``V_o`` of (20) (position task: ``e_p`` part)."""
-    M = dynamics.mass_matrix(model, q)
-    V_o = 0.5 * la.dot(e_p, e_p)
+    ch, dp, inert = dynamics._setup(model, q)
+    return lyapunov_terms(cfg, dp, ch, inert, la.entries(r_q), la.entries(e_p),
+                          la.entries(e_phi))
+
+
+def lyapunov_terms(cfg: ControllerConfig, dp, ch, inert, r_q, e_p, e_phi):
+    """:func:`lyapunov` from the model's frames and inertials (scalars in, a scalar out):
+    ``r_q^T M r_q / 2`` by the links' velocities (:func:`dynamics.kinetic_energy_terms`)."""
+    V_o = 0.5 * la.dotn(e_p, e_p)
     if cfg.m == 6:
-        V_o = V_o + (1.0 - e_phi[0]) ** 2 + la.dot(e_phi[1:], e_phi[1:])
-    return 0.5 * la.dot(r_q, la.mv(M, r_q)) + V_o
+        V_o = V_o + (1.0 - e_phi[0]) ** 2 + la.dotn(e_phi[1:], e_phi[1:])
+    return dynamics.kinetic_energy_terms(dp, ch, inert, r_q) + V_o

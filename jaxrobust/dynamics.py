@@ -361,7 +361,28 @@ def plant_terms(robot: Robot, q, qd):
 
 def kinetic_energy(robot: Robot, q, qd):
     """``qd^T M(q) qd / 2`` J."""
-    return 0.5 * la.dot(qd, la.mv(mass_matrix(robot, q), qd))
+    ch, dp, inert = _setup(robot, q)
+    return kinetic_energy_terms(dp, ch, inert, la.entries(qd))
+
+
+def kinetic_energy_terms(dp: DynParams, ch: kinematics.Chain, inert: Inertials, v):
+    """``v^T M(q) v / 2`` (armature included) from the frames and inertials, by the links'
+    velocities under joint rates ``v`` (``n`` scalars), without the mass matrix:
+    ``sum_i (m_i |v_ci|^2 + w_i^T I_i w_i + armature_i v_i^2) / 2`` with ``w_i`` the link's
+    angular velocity and ``v_ci`` its COM's velocity. A few hundred operations, one fused
+    loop under ``vmap``; :func:`composite_mass_matrix` is ~2,000."""
+    z, s = ch.axis, ch.axis_point
+    zero = jnp.zeros_like(v[0])
+    w = vs = (zero, zero, zero)  # link i-1's angular velocity, joint i's axis point's velocity
+    twice = zero
+    for i in range(len(z)):
+        if i:
+            vs = la.add3(vs, la.cross3(w, la.sub3(s[i], s[i - 1])))
+        w = la.add3(w, la.scale3(v[i], z[i]))
+        vc = la.add3(vs, la.cross3(w, la.sub3(inert.c[i], s[i])))
+        twice = (twice + inert.mass[i] * la.dot3(vc, vc) + la.dot3(w, la.sym_mv3(inert.I[i], w))
+                 + dp.armature[i] * v[i] * v[i])
+    return 0.5 * twice
 
 
 def potential_energy(robot: Robot, q):

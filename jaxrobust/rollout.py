@@ -259,6 +259,7 @@ class _Stage1(NamedTuple):
     z_n: jax.Array  # ||z_q||
     e_N_n: jax.Array  # ||e_N||
     ratio: jax.Array  # ||W theta~ + xi_rq|| / rho_q of (29) (0 unless measured)
+    V: jax.Array  # V of (35) at the step's start: at the first step only (0 at the others)
 
 
 class State(NamedTuple):
@@ -283,8 +284,13 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
     """One closed-loop rollout; ``plant`` is the true robot, ``model`` the nominal one.
 
     Everything inside the loop is scalar code (:mod:`jaxrobust._linalg`): the state is
-    lists of scalars, and the robots' constant parameters are prepared once, before
-    the loop, so that under ``vmap`` every quantity is one contiguous batch vector.
+    lists of scalars, so that under ``vmap`` every quantity is one contiguous batch vector.
+    The plant's inertial parameters (perturbed per sample in a Monte Carlo) are split into
+    scalars once, before the loops. The nominal model's parameters, the geometry and the
+    limits (shared by every sample of a batch) are split inside the loop bodies instead:
+    there XLA reads each scalar inside the fused loops that use it, where a scalar
+    prepared before the loops is a loop operand of its own, one compiled kernel each
+    (~250 of the Monte Carlo program's kernels, ``benchmarks/RESULTS.md``, session 15).
     """
     dtype = init.q.dtype
     dt = jnp.asarray(cfg.dt, dtype)
@@ -293,15 +299,14 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
         key = jax.random.PRNGKey(0)
     anchor = _batch_anchor(dtype, plant, model, gains, traj, disturbance, init, key, noise,
                            obstacles)
-    mprep = ctl.prepare(model)
-    pkin, pdyn = kinematics.kin_params(plant), dynamics.dyn_params(plant)
+    pdyn = dynamics.dyn_params(plant)
+    limits = lambda: [la.entries(x) for x in (plant.tau_max, plant.q_min, plant.q_max)]
     shared = noise is None and _same_kinematics(plant, model)
     amp, freq, phase = (jnp.asarray(a) for a in (disturbance.amplitude, disturbance.freq,
                                                   disturbance.phase))
     K = amp.shape[1]
     dist = [([amp[j, k] for k in range(K)], [freq[j, k] for k in range(K)],
              [phase[j, k] for k in range(K)], disturbance.bias[j]) for j in range(n)]
-    tau_max, q_min, q_max = (la.entries(x) for x in (plant.tau_max, plant.q_min, plant.q_max))
 
     def xi_at(t):  # the disturbance xi_d(t), n scalars
         out = []
@@ -316,22 +321,24 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
         if meas is not None:
             q = [a + b for a, b in zip(q, meas[0], strict=True)]
             qd = [a + b for a, b in zip(qd, meas[1], strict=True)]
-        return ctl.law(model, mprep, gains, ctrl, traj, t, q, qd, phi_d, e_ref, obstacles)
+        return ctl.law(model, ctl.prepare(model), gains, ctrl, traj, t, q, qd, phi_d, e_ref,
+                       obstacles)
 
     def plant_at(t, q, qd, tau, c):
         """``qdd`` of the true plant under ``tau`` (n scalars) and the disturbance, with
         what the (29) check reuses: its frames, inertials, friction and ``xi_d(t)``."""
-        ch = c.chain if (shared and c is not None) else kinematics.chain(plant, q, pkin)
+        ch = c.chain if (shared and c is not None) else kinematics.chain(plant, q)
         inert = dynamics.inertials(pdyn, ch)
         F = dynamics.friction_terms(pdyn, qd)
         xi = xi_at(t)
         if cfg.saturate:
+            tau_max = limits()[0]
             tau = [jnp.clip(x, -u, u) for x, u in zip(tau, tau_max, strict=True)]
         rhs = [a - b - c_ for a, b, c_ in zip(tau, xi, F, strict=True)]
         qdd = dynamics.forward_dynamics_terms(pdyn, ch, inert, qd, rhs)
         return qdd, (ch, inert, F, xi)
 
-    def stage1(c: ctl.Law, qd, plant_parts, meas_qd) -> _Stage1:
+    def stage1(c: ctl.Law, qd, plant_parts, meas_qd, first_step) -> _Stage1:
         ch, inert, F, xi = plant_parts
         z = c.r_q + ctl.task_error_terms(ctrl, c.e_p, c.e_phi)
         e_N = ctl.subtask_error(c, meas_qd)
@@ -343,13 +350,24 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
             ratio = la.safe_norm_seq(diff) / c.rho_q
         else:
             ratio = jnp.zeros_like(c.rho_q)
+        # V(0) of Theorem 1 from the law's own frames and inertials, at the first step only
+        # (the step index is not batched: under vmap this stays a branch).
+        if first_step is None:
+            V = jnp.zeros_like(c.rho_q)
+        else:
+            V = jax.lax.cond(first_step, lambda _: _lyapunov(c),
+                             lambda _: jnp.zeros_like(c.rho_q), None)
         return _Stage1(list(c.tau), tuple(c.e_p), tuple(c.e_phi), list(c.r_q),
-                       la.safe_norm_seq(z), la.safe_norm_seq(e_N), ratio)
+                       la.safe_norm_seq(z), la.safe_norm_seq(e_N), ratio, V)
+
+    def _lyapunov(c: ctl.Law):
+        return ctl.lyapunov_terms(ctrl, ctl.prepare(model).dyn, c.chain, c.inert, c.r_q, c.e_p,
+                                  c.e_phi)
 
     nodes = jnp.asarray(RK4_NODES, dtype)
     weights = jnp.asarray(RK4_WEIGHTS, dtype)
 
-    def rk4(t, x, e_ref, meas, s1_init):
+    def rk4(t, x, e_ref, meas, s1_init, first_step):
         """One classical RK4 step from ``x = (q, qd, phi_d)`` at ``t``; also returns the
         law's stage-1 summary. The four stages run as a loop over the tableau, so the
         program holds one copy of the law and the plant (XLA compile time scales with
@@ -367,7 +385,7 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
                     qdd, parts = plant_at(t_i, q_i, qd_i, c.tau, c)
                     mqd = qd_i if meas_qd is None else [a + b for a, b in
                                                         zip(qd_i, meas_qd, strict=True)]
-                    return list(c.tau), qdd, stage1(c, qd_i, parts, mqd)
+                    return list(c.tau), qdd, stage1(c, qd_i, parts, mqd, first_step)
 
                 def later_stage(_):
                     qdd, _ = plant_at(t_i, q_i, qd_i, tau_held, None)
@@ -379,7 +397,7 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
                 qdd, parts = plant_at(t_i, q_i, qd_i, c.tau, c)
                 mqd = qd_i if meas_qd is None else [a + b for a, b in
                                                     zip(qd_i, meas_qd, strict=True)]
-                s1 = jax.lax.cond(i == 0, lambda _: stage1(c, qd_i, parts, mqd),
+                s1 = jax.lax.cond(i == 0, lambda _: stage1(c, qd_i, parts, mqd, first_step),
                                   lambda _: s1, None)
             dphi = list(quat.derivative_entries(phi_i, traj.angular_velocity(t_i)))
             k_i = (list(qd_i), list(qdd), dphi)
@@ -400,10 +418,11 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
         return (q, qd, [p / phi_n for p in phi]), s1
 
     zero = anchor
-    s1_zero = _Stage1([zero] * n, (zero,) * 3, (zero,) * 4, [zero] * n, zero, zero, zero)
+    s1_zero = _Stage1([zero] * n, (zero,) * 3, (zero,) * 4, [zero] * n, zero, zero, zero, zero)
 
     def step(state: State, k):
         j_in = k % cfg.trace_every  # position inside the trace interval
+        tau_max, q_min, q_max = limits()
         t = k.astype(dtype) * dt
         if noise is not None:
             kq, kqd = jax.random.split(jax.random.fold_in(key, k))
@@ -413,7 +432,7 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
         else:
             meas = None
         x = (state.q, state.qd, state.phi_d)
-        x_new, c1 = rk4(t, x, state.e_ref, meas, s1_zero)
+        x_new, c1 = rk4(t, x, state.e_ref, meas, s1_zero, None if noise is not None else k == 0)
 
         # Metrics of the state at t (stage 1 of this step).
         q, qd = state.q, state.qd
@@ -508,12 +527,12 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
         first = state.first
         if noise is None:  # the control at t = 0 (z0, V0, phi0), from the first step
             first = jax.tree_util.tree_map(lambda a, b: jnp.where(k == 0, a, b),
-                                           (c1.z_n, c1.r_q, c1.e_p, c1.e_phi), first)
+                                           (c1.z_n, c1.e_phi, c1.V), first)
         return State(*x_out, e_ref_out, new_acc, new_status, t_fail, first, row), None
 
     def health(q):
         """``(sigma_min(J), sqrt(det(J J^T)))`` of the plant's task Jacobian at ``q``."""
-        ch = kinematics.chain(plant, q, pkin)
+        ch = kinematics.chain(plant, q)
         cols = [c[:m] for c in kinematics.jacobian_columns(ch, ch.ee_p)]
         A = la.gram_lower(cols)
         L = la.cholesky(A)
@@ -541,7 +560,7 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
     qd0 = [x + anchor for x in la.entries(init.qd)]
     phi0 = [x + anchor for x in la.entries(traj.phi_d0.astype(dtype))]
     e_ref0 = [x + anchor for x in la.entries(init.e_ref)]
-    first0 = (zero, [zero] * n, (zero,) * 3, (zero,) * 4) if noise is None else ()
+    first0 = (zero, (zero,) * 4, zero) if noise is None else ()
     acc0 = dict(n_after=zero, e_p_sq=zero, e_p_max=zero, e_eps_sq=zero, e_eps_max=zero,
                 one_minus_eta_max=zero, e_N_sq=zero, e_N_max=zero, z_sup=zero, tau_peak=zero,
                 tau_excess=zero, tracking_cost=zero, tracking_cost_o=zero, torque_cost=zero,
@@ -563,17 +582,15 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
     state, (rows, sig, manip) = jax.lax.scan(outer, state0, jnp.arange(cfg.n_trace))
     acc = state.acc
     if noise is None:
-        z0_n, r_q_c0, e_p_c0, e_phi_c0 = state.first
+        z0_n, e_phi_c0, V0 = state.first
     else:
         c0 = law_at(jnp.zeros((), dtype), q0, qd0, phi0, e_ref0, None)
         z0_n = la.safe_norm_seq(c0.r_q + ctl.task_error_terms(ctrl, c0.e_p, c0.e_phi))
-        r_q_c0, e_p_c0, e_phi_c0 = c0.r_q, c0.e_p, c0.e_phi
+        e_phi_c0, V0 = c0.e_phi, _lyapunov(c0)
     n_after = jnp.maximum(acc["n_after"], 1.0)
     phi0_m = (1.0 - e_phi_c0[0]) ** 2 if m == 6 else zero
-    margin_final = jnp.minimum(state.q[0] - q_min[0], q_max[0] - state.q[0])
-    for j in range(1, n):
-        margin_final = jnp.minimum(margin_final, jnp.minimum(state.q[j] - q_min[j],
-                                                             q_max[j] - state.q[j]))
+    q_end = jnp.stack(state.q)
+    margin_final = jnp.min(jnp.minimum(q_end - plant.q_min, plant.q_max - q_end))
     metrics = Metrics(
         e_p_rms=jnp.sqrt(acc["e_p_sq"] / n_after), e_p_max=acc["e_p_max"],
         e_p_final=acc["last"][0],
@@ -582,8 +599,7 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
         one_minus_eta_max=acc["one_minus_eta_max"], one_minus_eta_final=acc["last"][2],
         e_N_rms=jnp.sqrt(acc["e_N_sq"] / n_after), e_N_max=acc["e_N_max"],
         z_sup=acc["z_sup"], z0=z0_n,
-        V0=ctl.lyapunov(model, ctrl, jnp.stack(q0), jnp.stack(list(r_q_c0)),
-                        jnp.stack(list(e_p_c0)), jnp.stack(list(e_phi_c0))),
+        V0=V0,
         phi0=phi0_m,
         tau_peak=acc["tau_peak"], tau_excess=acc["tau_excess"],
         tracking_cost=acc["tracking_cost"], tracking_cost_o=acc["tracking_cost_o"],

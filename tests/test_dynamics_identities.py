@@ -82,6 +82,7 @@ def _both_sides(robot, q, qd, qdd, v):
         tau=tau,
         p=p,
         M=dynamics.mass_matrix(robot, q),
+        T=dynamics.kinetic_energy(robot, q, qd),
         Mdot=Mdot,
         C=dynamics.coriolis_matrix(robot, q, qd),
         Cv=dynamics.coriolis_times(robot, q, qd, v),
@@ -111,6 +112,16 @@ def test_mass_matrix_spd(case):
     M = np.asarray(case[1]["M"])
     assert_close(M, np.swapaxes(M, 1, 2), "exact")
     assert np.all(np.linalg.eigvalsh(M)[:, 0] > 0)
+
+
+def test_kinetic_energy_is_the_mass_matrix_quadratic_form(case):
+    """``kinetic_energy`` sums the links' energies from their velocities (no mass
+    matrix): it must be ``qd^T M qd / 2`` of the composite-rigid-body ``M``."""
+    (_, qd, _, _), out = case
+    M, T = np.asarray(out["M"]), np.asarray(out["T"])
+    want = 0.5 * np.einsum("bi,bij,bj->b", qd, M, qd)
+    assert_close(T, want, (1e-13, 0.0))
+    assert np.all(want > 0)
 
 
 def test_mdot_minus_2c_is_skew(case):
