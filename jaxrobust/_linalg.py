@@ -333,11 +333,12 @@ def eigvalsh_sym(A, sweeps: int | None = None):
     disjoint rotations (``N`` = ``n`` rounded up to even; an odd ``n`` gets a zero row and
     column that no rotation moves, and its zero is left out of the result). Convergence is
     quadratic, as for the cyclic order: the default ``max(6, n)`` sweeps leave the
-    eigenvalues at round-off for the 3x3 to 7x7 matrices used here (relative error 1e-15
-    at 6 sweeps, 8e-11 at 5 for 7x7; tested against LAPACK). Rotation ``(p, q)`` sets
-    ``a_pq = 0``, moves ``t a_pq`` between ``a_pp`` and ``a_qq`` and turns the entries of
-    rows ``p`` and ``q`` (Rutishauser's form, Numerical Recipes 11.1); an entry between two
-    pairs of a round is turned by both rotations.
+    eigenvalues at round-off for the 3x3 to 7x7 matrices used here (measured against LAPACK
+    on 400 random SPD matrices per size plus near-singular, repeated and diagonal ones:
+    relative error 1.6e-15 at 5 and at 6 sweeps for n = 3, 6, 7; ``tests/test_linalg.py``).
+    Rotation ``(p, q)`` sets ``a_pq = 0``, moves ``t a_pq`` between ``a_pp`` and ``a_qq``
+    and turns the entries of rows ``p`` and ``q`` (Rutishauser's form, Numerical Recipes
+    11.1); an entry between two pairs of a round is turned by both rotations.
 
     The matrix is held by position, each round rotates the pairs of positions ``(0, 1),
     (2, 3), ...`` and then moves the entries to new positions by one fixed permutation

@@ -376,15 +376,19 @@ def control(model: Robot, gains: Gains, cfg: ControllerConfig, traj, t, q, qd, p
 
 def lyapunov(model: Robot, cfg: ControllerConfig, q, r_q, e_p, e_phi):
     """``V = r_q^T M r_q / 2 + V_o`` of (35) with ``V_o`` of (20) (position task: ``e_p`` part)."""
-    ch, dp, inert = dynamics._setup(model, q)
-    return lyapunov_terms(cfg, dp, ch, inert, la.entries(r_q), la.entries(e_p),
-                          la.entries(e_phi))
+    return dynamics.kinetic_energy(model, q, r_q) + _task_lyapunov(cfg, la.entries(e_p),
+                                                                   la.entries(e_phi))
 
 
 def lyapunov_terms(cfg: ControllerConfig, dp, ch, inert, r_q, e_p, e_phi):
     """:func:`lyapunov` from the model's frames and inertials (scalars in, a scalar out):
     ``r_q^T M r_q / 2`` by the links' velocities (:func:`dynamics.kinetic_energy_terms`)."""
+    return dynamics.kinetic_energy_terms(dp, ch, inert, r_q) + _task_lyapunov(cfg, e_p, e_phi)
+
+
+def _task_lyapunov(cfg: ControllerConfig, e_p, e_phi):
+    """``V_o`` of (20) from scalars: ``||e_p||^2 / 2`` (+ ``(1 - e_eta)^2 + ||e_eps||^2``)."""
     V_o = 0.5 * la.dotn(e_p, e_p)
     if cfg.m == 6:
         V_o = V_o + (1.0 - e_phi[0]) ** 2 + la.dotn(e_phi[1:], e_phi[1:])
-    return dynamics.kinetic_energy_terms(dp, ch, inert, r_q) + V_o
+    return V_o

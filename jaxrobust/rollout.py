@@ -290,7 +290,7 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
     limits (shared by every sample of a batch) are split inside the loop bodies instead:
     there XLA reads each scalar inside the fused loops that use it, where a scalar
     prepared before the loops is a loop operand of its own, one compiled kernel each
-    (~250 of the Monte Carlo program's kernels, ``benchmarks/RESULTS.md``, session 15).
+    (~150 of the Monte Carlo program's kernels, ``benchmarks/RESULTS.md``, session 15).
     """
     dtype = init.q.dtype
     dt = jnp.asarray(cfg.dt, dtype)
