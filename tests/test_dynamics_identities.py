@@ -59,7 +59,12 @@ def _states(robot, n=N_STATES, seed=SEED):
 
 
 def _batched(fun, robot, *args):
-    return jax.jit(jax.vmap(fun, in_axes=(None,) + (0,) * len(args)))(robot, *args)
+    """``fun`` over a batch of states, evaluated eagerly (op by op, no program compiled).
+    These functions have no loops: unrolled over the links, one compiled program of
+    ``_both_sides`` took longer to trace and compile than its thousands of operations take
+    to run one by one (PUMA: 45 s as a program at the tests' compile flags, 19 s
+    eagerly; ``benchmarks/RESULTS.md``, session 16)."""
+    return jax.vmap(fun, in_axes=(None,) + (0,) * len(args))(robot, *args)
 
 
 def _scaled(x, ref):
@@ -72,8 +77,8 @@ FD_STEP = 1e-5  # central differences of J along qd
 
 
 def _both_sides(robot, q, qd, qdd, v):
-    """Both sides of every identity below for one state; one compile per robot
-    (compiling the unrolled chain dominates the cost of these tests)."""
+    """Both sides of every identity below for one state (:func:`_batched` evaluates them
+    for all states at once)."""
     _, Mdot = jax.jvp(lambda q_: dynamics.mass_matrix(robot, q_), (q,), (qd,))
     p, R = kinematics.forward(robot, q)
     J = kinematics.jacobian(robot, q)
@@ -236,8 +241,8 @@ def test_energy_conserved_under_rk4(robot):
 
 
 def test_vmap_equals_loop(robot, case):
-    """The batched program of ``case`` gives each sample what the one-sample program
-    gives."""
+    """The batched evaluation of ``case`` gives each sample what the compiled one-sample
+    program gives."""
     (q, qd, _, _), out = case
     one = jax.jit(dynamics.forward_dynamics)
     loop = np.stack([one(robot, *a) for a in zip(q[:4], qd[:4], out["tau"][:4], strict=True)])
@@ -251,9 +256,9 @@ def test_gradients(robot, case):
     in all four per mode.
 
     These are the two halves of ``jax.test_util.check_grads(f, args, order=1,
-    modes=["fwd", "rev"])``, given explicitly compiled ``f``, JVP and VJP programs:
-    ``check_grads`` itself differentiates through ``jit``, where no compiler options
-    can be set, and the default compile of these derivative programs takes minutes.
+    modes=["fwd", "rev"])``, with ``f``, its JVP and its VJP evaluated eagerly (op by op:
+    these loop-free functions run faster so than they compile as programs, see
+    :func:`_batched`).
 
     Forward dynamics is taken at the torque that produces ``qdd`` (arbitrary torques
     give the Panda's light wrist accelerations of 1e4 rad/s^2). ``eps = 1e-6``: the
@@ -268,12 +273,9 @@ def test_gradients(robot, case):
         return (dynamics.inverse_dynamics(r, q, qd, qdd),
                 dynamics.forward_dynamics(r, q, qd, tau))
 
-    f_jit = jax.jit(f)
-    f_jvp = jax.jit(lambda primals, tangents: jax.jvp(f, primals, tangents))
-    vjp_apply = jax.jit(lambda primals, ct: jax.vjp(f, *primals)[1](ct))
     args = (q, robot.mass, robot.com, robot.inertia)
-    check_jvp(f_jit, f_jvp, args, eps=1e-6)
-    check_vjp(f_jit, lambda *a: (f_jit(*a), lambda ct: vjp_apply(a, ct)), args, eps=1e-6)
+    check_jvp(f, lambda primals, tangents: jax.jvp(f, primals, tangents), args, eps=1e-6)
+    check_vjp(f, lambda *a: jax.vjp(f, *a), args, eps=1e-6)
 
 
 def _f32_terms(robot, q, qd, qdd, tau):
