@@ -27,8 +27,10 @@ N_STATES = 3
 
 @pytest.fixture(scope="module", params=["puma_position", "panda"])
 def laws_at_states(request):
-    """Every law at ``N_STATES`` random states (one program for all the laws: XLA computes
-    what they share once), and the states: the cases and states of ``test_controller``
+    """Every law at ``N_STATES`` random states, evaluated eagerly (op by op: these loop-free
+    laws took longer to trace and compile as one program, Panda 35.5 s against 23.6 s
+    eagerly, ``benchmarks/RESULTS.md``, session 16), and the states: the cases and states
+    of ``test_controller``
     (PUMA position task and Panda pose task, self-motion criteria on, ``rho_q``
     state-dependent)."""
     model, traj, cfg, gains = _case(request.param)
@@ -39,7 +41,7 @@ def laws_at_states(request):
         return {law: ctl.control(model, gains, dataclasses.replace(cfg, law=law), traj, t_, q_,
                                  qd_, p_, e_) for law in ctl.LAWS}
 
-    out = jax.jit(jax.vmap(every_law))(t, q, qd, phi, e_ref)
+    out = jax.vmap(every_law)(t, q, qd, phi, e_ref)
     return model, cfg, gains, (q, qd), out
 
 
