@@ -78,6 +78,7 @@ def initial(q0, qd0=None, e_ref=None) -> Initial:
 
 
 TRACE_MODES = ("none", "scalars", "vectors", "full")
+NO_GRADIENT = ("assumption", "health")  # RolloutConfig.no_gradient
 
 
 @dataclass(frozen=True)
@@ -95,7 +96,11 @@ class RolloutConfig:
     singularity threshold ``delta``, ``stop_on``: status names that end (freeze) a
     rollout; ``checkpoint``: wrap each RK4 step and each of its stages in
     ``jax.checkpoint``, so reverse-mode gradients store one state per step and
-    recompute the step's internals (memory bounded for long horizons).
+    recompute the step's internals (memory bounded for long horizons); ``no_gradient``:
+    names from :data:`NO_GRADIENT` whose metrics keep their values but pass no derivative
+    (``"assumption"``: the (29) check, ``"health"``: ``sigma_min(J)`` and the
+    manipulability at trace points), so that a reverse pass for another metric does not
+    run backward through them.
     """
 
     dt: float = 1e-3
@@ -109,6 +114,7 @@ class RolloutConfig:
     sigma_min: float = 1e-3
     stop_on: tuple[str, ...] = ("nonfinite", "joint_limit", "singular")
     checkpoint: bool = False
+    no_gradient: tuple[str, ...] = ()
 
     def __post_init__(self):
         if not (self.dt > 0 and np.isfinite(self.dt)):
@@ -124,6 +130,9 @@ class RolloutConfig:
         for s in self.stop_on:
             if s not in STATUS_BITS:
                 raise ValueError(f"stop_on: unknown status {s!r}; choose from {tuple(STATUS_BITS)}")
+        for s in self.no_gradient:
+            if s not in NO_GRADIENT:
+                raise ValueError(f"no_gradient: unknown part {s!r}; choose from {NO_GRADIENT}")
 
     @property
     def n_trace(self) -> int:
@@ -345,9 +354,13 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
         if cfg.check_assumption:
             # (29) on the true plant at the true state: W theta of the plant, with the
             # law's qd_r, qdd_r, plus its friction and the disturbance, against W_hat.
-            W = dynamics.reference_torque_terms(pdyn, ch, inert, qd, c.qd_r, c.qdd_r)
-            diff = [w + f + x - wh for w, f, x, wh in zip(W, F, xi, c.W_hat, strict=True)]
-            ratio = la.safe_norm_seq(diff) / c.rho_q
+            args = (pdyn, ch, inert, qd, c.qd_r, c.qdd_r, F, xi, c.W_hat, c.rho_q)
+            if "assumption" in cfg.no_gradient:
+                args = jax.lax.stop_gradient(args)
+            pd_, ch_, in_, qd_, qd_r, qdd_r, F_, xi_, W_hat, rho_q = args
+            W = dynamics.reference_torque_terms(pd_, ch_, in_, qd_, qd_r, qdd_r)
+            diff = [w + f + x - wh for w, f, x, wh in zip(W, F_, xi_, W_hat, strict=True)]
+            ratio = la.safe_norm_seq(diff) / rho_q
         else:
             ratio = jnp.zeros_like(c.rho_q)
         # V(0) of Theorem 1 from the law's own frames and inertials, at the first step only
@@ -532,7 +545,10 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
 
     def health(q):
         """``(sigma_min(J), sqrt(det(J J^T)))`` of the plant's task Jacobian at ``q``."""
-        ch = kinematics.chain(plant, q)
+        robot = plant
+        if "health" in cfg.no_gradient:
+            robot, q = jax.lax.stop_gradient((plant, q))
+        ch = kinematics.chain(robot, q)
         cols = [c[:m] for c in kinematics.jacobian_columns(ch, ch.ee_p)]
         A = la.gram_lower(cols)
         L = la.cholesky(A)

@@ -156,7 +156,13 @@ def evaluate_function(scn: Scenario, spec: perturb.Spec, sc: SearchConfig,
     """``f(v, fixed, arrays) -> (surrogate, aux)`` for one sample: ``v`` the box variates,
     ``fixed`` the directions and noise key, ``arrays`` :func:`montecarlo.scenario_arrays`.
     ``aux``: the true metric, a score (``+inf`` if stopped), status, metrics, traces."""
-    cfg = replace(montecarlo.mc_rollout_config(scn), checkpoint=checkpoint)
+    # The reverse pass (checkpoint) differentiates sc.metric alone: the kinematic-health
+    # check and, unless it is the metric, the (29) check keep their values (the aux metrics)
+    # but pass no derivative, so the backward pass skips them.
+    no_grad = ()
+    if checkpoint:
+        no_grad = ("health",) + (() if sc.metric == "assumption_ratio_max" else ("assumption",))
+    cfg = replace(montecarlo.mc_rollout_config(scn), checkpoint=checkpoint, no_gradient=no_grad)
     trace_name, after = METRICS.get(sc.metric, (None, False))
 
     def f(v, fixed, a):

@@ -17,6 +17,8 @@ loop is invariant under a change of time scale ``t = c s`` when inertias scale b
 stepping the original with ``c dt``, in exact arithmetic.
 """
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -331,3 +333,27 @@ def test_measurement_noise_is_reproducible_with_the_key(zoh):
     # Small noise, small effect: the tracking error barely moves.
     assert abs(float(a.metrics.e_p_max) - float(quiet.metrics.e_p_max)) < 0.2 * float(
         quiet.metrics.e_p_max)
+
+
+def test_no_gradient_stops_the_derivatives_of_the_checks():
+    """``RolloutConfig.no_gradient``: the (29) check and the kinematic-health check pass no
+    derivative (forward mode along a scaling of the plant's link masses, 20 steps), while
+    the tracking metrics keep theirs; ``jaxrobust.worstcase`` differentiates so, and
+    ``tests/test_dgsm.py`` holds its gradients to central differences and its values to
+    the forward program's."""
+    scn = S.load(overrides={"simulation": {"duration": 0.02, "dt": 1e-3, "trace_every": 5}})
+    cfg = dataclasses.replace(scn.rollout, traces="none", no_gradient=ro.NO_GRADIENT)
+
+    def metrics(s):
+        plant = scn.model.replace(mass=scn.model.mass * s)
+        return ro.rollout(plant, scn.model, scn.gains, scn.trajectory, scn.disturbance,
+                          scn.init, cfg, scn.controller).metrics
+
+    m, dm = jax.jit(lambda s: jax.jvp(metrics, (s,), (jnp.ones_like(s),)))(f64(1.1))
+    assert float(m.assumption_ratio_max) > 0 and float(m.sigma_min) > 0
+    for name in ("assumption_ratio_max", "assumption_frac", "sigma_min",
+                 "manipulability_min", "manipulability_final"):
+        assert float(getattr(dm, name)) == 0.0, name
+    assert abs(float(dm.e_p_rms)) > 0 and abs(float(dm.tau_peak)) > 0
+    with pytest.raises(ValueError, match="no_gradient"):
+        dataclasses.replace(scn.rollout, no_gradient=("metrics",))
