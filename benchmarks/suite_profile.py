@@ -34,6 +34,9 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
+sys.path.insert(0, str(HERE))
+from throughput import machine  # noqa: E402
+
 LAZY_IMPORT_TESTS = ("tests/test_config.py::test_config_imports_no_jax",
                      "tests/test_docs.py::test_public_surface_is_stated_and_lazy")
 
@@ -137,10 +140,7 @@ def main():
               f"{r['compile_s']:.1f} | {r.get('compiles', 0)} | {r.get('cache_hits', 0)} | "
               f"{r.get('cache_misses', 0)} |")
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    machine = {"cpu": next((line.split(":", 1)[1].strip() for line in
-                            open("/proc/cpuinfo") if line.startswith("model name")), "?")
-               if os.path.exists("/proc/cpuinfo") else "?", "cores": os.cpu_count()}
-    json.dump(dict(machine=machine, rc=rc, wall_s=wall, cpu_s=cpu, totals=totals, rows=rows),
+    json.dump(dict(machine=machine(), rc=rc, wall_s=wall, cpu_s=cpu, totals=totals, rows=rows),
               open(args.out, "w"), indent=1)
     print(f"\nwrote {args.out}")
     return rc

@@ -317,6 +317,11 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
     dist = [([amp[j, k] for k in range(K)], [freq[j, k] for k in range(K)],
              [phase[j, k] for k in range(K)], disturbance.bias[j]) for j in range(n)]
 
+    def frozen(part, tree):
+        """``tree`` itself, or with no derivative through it if ``part`` is in
+        ``cfg.no_gradient``."""
+        return jax.lax.stop_gradient(tree) if part in cfg.no_gradient else tree
+
     def xi_at(t):  # the disturbance xi_d(t), n scalars
         out = []
         for a_j, f_j, p_j, b_j in dist:
@@ -354,13 +359,13 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
         if cfg.check_assumption:
             # (29) on the true plant at the true state: W theta of the plant, with the
             # law's qd_r, qdd_r, plus its friction and the disturbance, against W_hat.
-            args = (pdyn, ch, inert, qd, c.qd_r, c.qdd_r, F, xi, c.W_hat, c.rho_q)
-            if "assumption" in cfg.no_gradient:
-                args = jax.lax.stop_gradient(args)
-            pd_, ch_, in_, qd_, qd_r, qdd_r, F_, xi_, W_hat, rho_q = args
-            W = dynamics.reference_torque_terms(pd_, ch_, in_, qd_, qd_r, qdd_r)
-            diff = [w + f + x - wh for w, f, x, wh in zip(W, F_, xi_, W_hat, strict=True)]
-            ratio = la.safe_norm_seq(diff) / rho_q
+            def ratio29(pdyn, ch, inert, qd, qd_r, qdd_r, F, xi, W_hat, rho_q):
+                W = dynamics.reference_torque_terms(pdyn, ch, inert, qd, qd_r, qdd_r)
+                diff = [w + f + x - wh for w, f, x, wh in zip(W, F, xi, W_hat, strict=True)]
+                return la.safe_norm_seq(diff) / rho_q
+
+            ratio = ratio29(*frozen("assumption", (pdyn, ch, inert, qd, c.qd_r, c.qdd_r, F, xi,
+                                                   c.W_hat, c.rho_q)))
         else:
             ratio = jnp.zeros_like(c.rho_q)
         # V(0) of Theorem 1 from the law's own frames and inertials, at the first step only
@@ -545,9 +550,7 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
 
     def health(q):
         """``(sigma_min(J), sqrt(det(J J^T)))`` of the plant's task Jacobian at ``q``."""
-        robot = plant
-        if "health" in cfg.no_gradient:
-            robot, q = jax.lax.stop_gradient((plant, q))
+        robot, q = frozen("health", (plant, q))
         ch = kinematics.chain(robot, q)
         cols = [c[:m] for c in kinematics.jacobian_columns(ch, ch.ee_p)]
         A = la.gram_lower(cols)
