@@ -468,7 +468,9 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
             one_m_eta = 1.0 - c1.e_phi[0]
         else:
             e_eps_n = one_m_eta = jnp.zeros_like(e_p_n)
-        z_n, e_N_n, ratio = c1.z_n, c1.e_N_n, c1.ratio
+        # ``ratio`` is from frozen inputs, but it reaches here through the RK4 stages' loop,
+        # whose carry starts at ``anchor`` (which has a derivative): frozen again.
+        z_n, e_N_n, ratio = c1.z_n, c1.e_N_n, frozen("assumption", c1.ratio)
         tau_abs = _max_abs(c1.tau)
         excess = jnp.maximum(jnp.abs(c1.tau[0]) - tau_max[0], 0.0)
         margin = jnp.minimum(q[0] - q_min[0], q_max[0] - q[0])
@@ -593,7 +595,13 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
                 tau_excess=zero, tracking_cost=zero, tracking_cost_o=zero, torque_cost=zero,
                 joint_margin_min=jnp.asarray(jnp.inf, dtype) + anchor,
                 e_eta_min=jnp.asarray(jnp.inf, dtype) + anchor,
-                assumption_held_steps=zero, assumption_ratio_max=zero, last=(zero, zero, zero))
+                last=(zero, zero, zero),
+                # (29)'s accumulators start frozen too and their updates add no derivative
+                # (``ratio`` is frozen), so their derivative is JAX's symbolic zero, exactly 0
+                # for every input, not a tangent carried through the loops that happens to
+                # be 0 (``anchor`` has a derivative).
+                **frozen("assumption", dict(assumption_held_steps=zero,
+                                            assumption_ratio_max=zero)))
     row0 = {}
     if cfg.traces != "none":
         row0 = dict(t=zero, e_p=zero, e_eps=zero, one_minus_eta=zero, z=zero, r_q=zero,

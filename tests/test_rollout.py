@@ -337,23 +337,43 @@ def test_measurement_noise_is_reproducible_with_the_key(zoh):
 
 def test_no_gradient_stops_the_derivatives_of_the_checks():
     """``RolloutConfig.no_gradient``: the (29) check and the kinematic-health check pass no
-    derivative (forward mode along a scaling of the plant's link masses, 20 steps), while
-    the tracking metrics keep theirs; ``jaxrobust.worstcase`` differentiates so, and
-    ``tests/test_dgsm.py`` holds its gradients to central differences and its values to
-    the forward program's."""
+    derivative, while the tracking metrics keep theirs. Read off the program of a jvp along a
+    scaling of the plant's link masses (20 steps), traced, not compiled: a frozen metric's
+    tangent is JAX's symbolic zero, a literal 0 among the program's outputs, so exactly 0 for
+    every input; without ``no_gradient`` the loops compute the same tangents.
+    ``jaxrobust.worstcase`` differentiates so, and ``tests/test_dgsm.py`` holds its
+    gradients to central differences and its values to the forward program's."""
+    from jax.extend import core as jcore
+
     scn = S.load(overrides={"simulation": {"duration": 0.02, "dt": 1e-3, "trace_every": 5}})
-    cfg = dataclasses.replace(scn.rollout, traces="none", no_gradient=ro.NO_GRADIENT)
 
-    def metrics(s):
-        plant = scn.model.replace(mass=scn.model.mass * s)
-        return ro.rollout(plant, scn.model, scn.gains, scn.trajectory, scn.disturbance,
-                          scn.init, cfg, scn.controller).metrics
+    def tangents(no_gradient):
+        cfg = dataclasses.replace(scn.rollout, traces="none", no_gradient=no_gradient)
 
-    m, dm = jax.jit(lambda s: jax.jvp(metrics, (s,), (jnp.ones_like(s),)))(f64(1.1))
-    assert float(m.assumption_ratio_max) > 0 and float(m.sigma_min) > 0
+        def metrics(s):
+            plant = scn.model.replace(mass=scn.model.mass * s)
+            return ro.rollout(plant, scn.model, scn.gains, scn.trajectory, scn.disturbance,
+                              scn.init, cfg, scn.controller).metrics
+
+        jvp = lambda s: jax.jvp(metrics, (s,), (jnp.ones_like(s),))[1]
+        program = jax.make_jaxpr(jvp)(f64(1.1)).jaxpr
+        producer = {v: e for e in program.eqns for v in e.outvars}
+
+        def constant_zero(v):  # a literal 0, or a broadcast of one
+            copies = ("broadcast_in_dim", "convert_element_type")
+            while not isinstance(v, jcore.Literal) and v in producer and (
+                    producer[v].primitive.name in copies):
+                v = producer[v].invars[0]
+            return isinstance(v, jcore.Literal) and float(v.val) == 0.0
+
+        return {k: constant_zero(v)
+                for k, v in zip(ro.Metrics._fields, program.outvars, strict=True)}
+
+    frozen, free = tangents(ro.NO_GRADIENT), tangents(())
     for name in ("assumption_ratio_max", "assumption_frac", "sigma_min",
                  "manipulability_min", "manipulability_final"):
-        assert float(getattr(dm, name)) == 0.0, name
-    assert abs(float(dm.e_p_rms)) > 0 and abs(float(dm.tau_peak)) > 0
+        assert frozen[name] and not free[name], name
+    for name in ("e_p_rms", "e_p_max", "tau_peak", "tracking_cost", "z_sup"):
+        assert not frozen[name] and not free[name], name
     with pytest.raises(ValueError, match="no_gradient"):
         dataclasses.replace(scn.rollout, no_gradient=("metrics",))
