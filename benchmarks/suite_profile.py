@@ -47,13 +47,13 @@ if _out:
     import jax.monitoring as _m
     _f = open(os.path.join(_out, f"{os.getpid()}.jsonl"), "a", buffering=1)
 
-    def _log(event, duration):
+    def _log(event, duration, name=""):
         _f.write(json.dumps([event, time.time(), duration,
-                             os.environ.get("PYTEST_CURRENT_TEST", "")]) + "\\n")
+                             os.environ.get("PYTEST_CURRENT_TEST", ""), name]) + "\\n")
 
     def _duration(event, duration, **kw):
         if event.startswith(("/jax/core/compile", "/jax/compilation_cache")):
-            _log(event, duration)
+            _log(event, duration, str(kw.get("fun_name", "")))
 
     def _event(event, **kw):
         if event.startswith("/jax/compilation_cache"):
@@ -80,13 +80,17 @@ def _union(intervals) -> float:
     return total + (cur[1] - cur[0] if cur is not None else 0.0)
 
 
-def summarise(folder: str) -> list[dict]:
+def summarise(folder: str) -> tuple[list[dict], list[dict]]:
+    """Per test (tracing, MLIR, compile, counts), and per (program name, test) the XLA
+    compiles longer than a second, longest first: the same name in several tests is a
+    candidate for one shared program."""
     per = collections.defaultdict(lambda: collections.defaultdict(list))
     counts = collections.defaultdict(collections.Counter)
+    programs = collections.defaultdict(list)
     for path in glob.glob(os.path.join(folder, "*.jsonl")):
         for line in open(path):
             try:
-                event, end, duration, test = json.loads(line)
+                event, end, duration, test, *name = json.loads(line)
             except ValueError:
                 continue
             test = test.rsplit(" (", 1)[0]  # drop pytest's "(setup)" / "(call)"
@@ -94,6 +98,8 @@ def summarise(folder: str) -> list[dict]:
                 per[test][PHASES[event]].append((end - duration, end))
                 if PHASES[event] == "compile":
                     counts[test]["compiles"] += 1
+                    if duration > 1.0:
+                        programs[(name[0] if name else "", test)].append(duration)
             elif event.endswith("cache_hits"):
                 counts[test]["cache_hits"] += 1
             elif event.endswith("cache_misses"):
@@ -104,7 +110,10 @@ def summarise(folder: str) -> list[dict]:
         comp = sum(e - s for s, e in d["compile"])
         rows.append(dict(test=test, total_s=trace + mlir + comp, trace_s=trace, mlir_s=mlir,
                          compile_s=comp, **counts[test]))
-    return sorted(rows, key=lambda r: -r["total_s"])
+    progs = [dict(program=p, test=t, compiles=len(d), compile_s=sum(d))
+             for (p, t), d in programs.items()]
+    return (sorted(rows, key=lambda r: -r["total_s"]),
+            sorted(progs, key=lambda r: -r["compile_s"]))
 
 
 def main():
@@ -128,7 +137,7 @@ def main():
         wall = time.perf_counter() - t0
         c1 = os.times()
         cpu = (c1.children_user - c0.children_user) + (c1.children_system - c0.children_system)
-        rows = summarise(str(events))
+        rows, progs = summarise(str(events))
     totals = {k: sum(r[k] for r in rows) for k in ("total_s", "trace_s", "mlir_s", "compile_s")}
     print(f"\npytest rc {rc}: wall {wall:.0f} s, CPU {cpu:.0f} s; building programs "
           f"{totals['total_s']:.0f} s (tracing {totals['trace_s']:.0f}, MLIR "
@@ -139,9 +148,13 @@ def main():
         print(f"| {r['test']} | {r['total_s']:.1f} | {r['trace_s']:.1f} | {r['mlir_s']:.1f} | "
               f"{r['compile_s']:.1f} | {r.get('compiles', 0)} | {r.get('cache_hits', 0)} | "
               f"{r.get('cache_misses', 0)} |")
+    print("\n| program (XLA compiles > 1 s) | test | compiles | compile s |")
+    print("|---|---|---|---|")
+    for r in progs[:args.top]:
+        print(f"| {r['program']} | {r['test']} | {r['compiles']} | {r['compile_s']:.1f} |")
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    json.dump(dict(machine=machine(), rc=rc, wall_s=wall, cpu_s=cpu, totals=totals, rows=rows),
-              open(args.out, "w"), indent=1)
+    json.dump(dict(machine=machine(), rc=rc, wall_s=wall, cpu_s=cpu, totals=totals, rows=rows,
+                   programs=progs), open(args.out, "w"), indent=1)
     print(f"\nwrote {args.out}")
     return rc
 
