@@ -5,13 +5,21 @@ import os
 
 # Every program the tests build (here, in the README's examples and in the CLI
 # subprocesses, which inherit the environment) compiles for speed of compilation: XLA:CPU's
-# older loop emitters, no LLVM optimisation and none of its expensive passes. The tests check
-# numerics, not speed (benchmarks/ measures the default flags users run). Set before the CPU
-# backend starts.
+# older loop emitters, no LLVM optimisation, none of its expensive passes and none of its
+# while-loop optimisations. The tests check numerics, not speed (benchmarks/ measures the
+# default flags users run). Set before the CPU backend starts.
 _FAST_FLAGS = {
     "xla_cpu_use_fusion_emitters": "false",
     "xla_backend_optimization_level": "0",
     "xla_llvm_disable_expensive_passes": "true",
+    # XLA's while-loop simplifier, loop-invariant code motion and constant sinking: at
+    # optimisation level 0 its HLO passes are ~60 % of a rollout program's compile, these
+    # three ~1/3 of them (they run to a fixpoint over the unrolled loop bodies). They move
+    # and prune code; the results move by XLA's rounding only (1.6e-14 relative on a
+    # Monte Carlo batch). Measured on the whole suite (benchmarks/RESULTS.md, session 18):
+    # the same 46 programs' XLA compile 701 -> 636 s.
+    "xla_disable_hlo_passes": ("simplify-while-loops,while-loop-invariant-code-motion,"
+                               "while-loop-constant-sinking"),
 }
 # One host device in the tests' own processes, pinned here: the commands' start-up
 # (cli.main -> xla_setup.configure_host) adds one device per core to XLA_FLAGS unless the
