@@ -641,16 +641,34 @@ COMMANDS = {"simulate": cmd_simulate, "selfmotion": cmd_selfmotion,
             "worstcase": cmd_worstcase, "compare": cmd_compare}
 
 
-def start_jax(float64: bool = True):
+def long_run(args) -> bool:
+    """Whether the command is a Monte Carlo study of at least
+    :data:`jaxrobust.xla_setup.LONG_RUN_SAMPLE_STEPS` sample-steps (samples x RK4 steps of
+    its resolved configuration; no JAX), whose loops then compile as XLA:CPU small calls
+    (:func:`jaxrobust.xla_setup.configure_host`). False for anything the command itself
+    will refuse."""
+    from jaxrobust.xla_setup import LONG_RUN_SAMPLE_STEPS
+    if getattr(args, "command", None) != "montecarlo":
+        return False
+    try:
+        sim = _resolve(args)["simulation"]
+        steps = int(round(float(sim["duration"]) / float(sim["dt"])))
+        return int(args.samples) * steps >= LONG_RUN_SAMPLE_STEPS
+    except Exception:  # an invalid input: the command reports it
+        return False
+
+
+def start_jax(float64: bool = True, long_run: bool = False):
     """Start JAX as the command-line tools (and the sweep scripts) run it; returns ``jax``.
 
     One XLA host device per core unless the user's ``XLA_FLAGS`` says otherwise
     (:func:`jaxrobust.xla_setup.configure_host`, before the CPU backend starts), float64
     unless ``float64=False``, and JAX's persistent compilation cache in
     :func:`jaxrobust.xla_setup.compile_cache_dir` (unless the user set one or turned it
-    off), so that a rerun of a study loads its programs instead of compiling them."""
+    off), so that a rerun of a study loads its programs instead of compiling them.
+    ``long_run``: a study long enough for XLA:CPU's small calls (:func:`long_run`)."""
     from jaxrobust.xla_setup import compile_cache_dir, configure_host
-    configure_host()
+    configure_host(long_run=long_run)
     import jax
     jax.config.update("jax_enable_x64", float64)
     cache = compile_cache_dir()
@@ -661,7 +679,7 @@ def start_jax(float64: bool = True):
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    start_jax(float64=not getattr(args, "float32", False))
+    start_jax(float64=not getattr(args, "float32", False), long_run=long_run(args))
     from jaxrobust.config import ConfigError
     from jaxrobust.distributed import DistributedError
     try:

@@ -32,15 +32,30 @@ def cores() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-def configure_host(devices: int | None = None, environ=None) -> str:
+# A long study's loops as XLA:CPU "small calls": its SmallWhileLoopHoisting pass turns every
+# while loop whose one iteration touches fewer bytes than the threshold into one call,
+# compiled as one function, instead of one dispatched kernel per fused loop (~3,500 per RK4
+# step, ~0.26 us each). Measured on `montecarlo --samples 2080 --duration 10 --dt 0.001`
+# (two devices, this 2-core machine, cache off; benchmarks/RESULTS.md, session 18): the
+# rollouts 72.4 -> 47.8 s (287,244 -> 435,564 sample-steps/s), the compile 30.0 -> 75.5 s,
+# the results equal to round-off (<= 9e-12 relative after 10,000 steps). The compile pays
+# back from ~4e7 sample-steps, so only studies of :data:`LONG_RUN_SAMPLE_STEPS` get it.
+SMALL_CALL_OPTION = "xla_cpu_small_while_loop_byte_threshold=1099511627776"
+LONG_RUN_SAMPLE_STEPS = 50_000_000  # samples x RK4 steps (~3 min of rollouts here)
+
+
+def configure_host(devices: int | None = None, environ=None, long_run: bool = False) -> str:
     """Add this project's XLA:CPU flags to ``environ["XLA_FLAGS"]`` (default
     ``os.environ``) unless they are already set; returns the resulting flags.
-    ``devices``: host devices to create (default :func:`cores`)."""
+    ``devices``: host devices to create (default :func:`cores`); ``long_run``: also
+    :data:`SMALL_CALL_OPTION` (unless the flags already name backend options)."""
     env = os.environ if environ is None else environ
     flags = env.get("XLA_FLAGS", "")
     extra = []
     if "xla_force_host_platform_device_count" not in flags:
         extra.append(f"--xla_force_host_platform_device_count={devices or cores()}")
+    if long_run and "xla_backend_extra_options" not in flags:
+        extra.append(f"--xla_backend_extra_options={SMALL_CALL_OPTION}")
     if extra:
         env["XLA_FLAGS"] = " ".join([flags, *extra]).strip()
     return env.get("XLA_FLAGS", "")

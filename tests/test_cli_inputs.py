@@ -86,6 +86,27 @@ def test_commands_add_one_host_device_per_core_unless_the_flags_name_a_count():
     assert configure_host(environ=mine) == "--xla_force_host_platform_device_count=1"
 
 
+def test_long_studies_compile_their_loops_as_small_calls():
+    """``montecarlo`` studies of >= LONG_RUN_SAMPLE_STEPS sample-steps (their resolved
+    samples x RK4 steps) start XLA with the small-call option; nothing else does, and a
+    user's own backend options are kept."""
+    from jaxrobust.xla_setup import LONG_RUN_SAMPLE_STEPS, SMALL_CALL_OPTION, configure_host
+    one = "--xla_force_host_platform_device_count=1"
+    assert configure_host(environ={"XLA_FLAGS": one}, long_run=True) == (
+        f"{one} --xla_backend_extra_options={SMALL_CALL_OPTION}")
+    theirs = {"XLA_FLAGS": f"{one} --xla_backend_extra_options=xla_cpu_flatten_after_fusion"}
+    assert configure_host(environ=dict(theirs), long_run=True) == theirs["XLA_FLAGS"]
+    assert configure_host(environ={"XLA_FLAGS": one}) == one
+    parse = cli.build_parser().parse_args
+    # The paper's full 20 s at its dt = 2.5e-4 s: 80,000 steps per sample.
+    assert 256 * 80_000 < LONG_RUN_SAMPLE_STEPS <= 1024 * 80_000
+    assert cli.long_run(parse(["montecarlo", "--samples", "1024"]))
+    assert not cli.long_run(parse(["montecarlo"]))  # 256 samples
+    assert not cli.long_run(parse(["montecarlo", "--samples", "1024", "--duration", "1"]))
+    assert not cli.long_run(parse(["simulate"]))
+    assert not cli.long_run(parse(["montecarlo", "--samples", "4096", "--dt", "-1"]))
+
+
 def test_gradient_sensitivity_flag_is_checked_at_the_boundary(capsys, tmp_path, no_build):
     out = str(tmp_path / "o")
     _refused(capsys, ["montecarlo", "--gradient-sensitivity", "1", "--out", out],

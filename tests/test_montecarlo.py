@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from conftest import assert_close
 
-from jaxrobust import dynamics, io, montecarlo, perturb, report, stats, uub
+from jaxrobust import dynamics, io, montecarlo, perturb, report, stats, uub, xla_setup
 from jaxrobust import rollout as ro
 from jaxrobust import scenario as S
 
@@ -93,7 +93,8 @@ def test_run_resume_and_two_devices_draw_the_same_samples(scn, spec, tmp_path):
     with pytest.raises(S.ConfigError, match="other settings"):
         montecarlo.run(scn, spec, 6, 12, out, chunk=4, resume=True, progress=False)
 
-    # The same seed on two forced host devices, chunked otherwise: the same samples.
+    # The same seed on two forced host devices, chunked otherwise, and the loops compiled as
+    # XLA:CPU small calls (what `montecarlo` does for long studies): the same samples.
     out2 = tmp_path / "mc2"
     code = textwrap.dedent(f"""
         import jax
@@ -103,9 +104,13 @@ def test_run_resume_and_two_devices_draw_the_same_samples(scn, spec, tmp_path):
         scn = S.load(overrides={OVERRIDES!r})
         spec = perturb.Spec(uncertainty=0.2, q0=perturb.Dist("uniform", 0.01))
         montecarlo.run(scn, spec, 6, 11, {str(out2)!r}, chunk=8, progress=False)
+        texts = [p.rollouts.as_text() for p in montecarlo._COMPILED.values()
+                 if isinstance(p, montecarlo.Programs)]
+        assert texts and all('xla_cpu_small_call="true"' in t for t in texts)
     """)
     env = dict(os.environ, XLA_FLAGS=os.environ.get("XLA_FLAGS", "")
-               + " --xla_force_host_platform_device_count=2")
+               + " --xla_force_host_platform_device_count=2"
+               + f" --xla_backend_extra_options={xla_setup.SMALL_CALL_OPTION}")
     subprocess.run([sys.executable, "-c", code], check=True, env=env, timeout=600)
     data3 = io.merge(out2, 6, 8)
     # worst_*: one entry per chunk, so they depend on the chunking; the run's worst
