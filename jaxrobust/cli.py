@@ -462,6 +462,10 @@ def _monte_carlo(scn, spec, st: dict, out: Path, *, merge_only: bool = False,
               f"({scn.controller.task} task), plant set {spec.plant_set}, uncertainty "
               f"{st['uncertainty']:.0%}, seed {st['seed']}, {job}{len(jax.local_devices())} "
               f"device(s) -> {out}", flush=True)
+        from jaxrobust.xla_setup import small_calls
+        if small_calls():
+            print("the loops compile as XLA:CPU small calls: a longer compile, faster "
+                  "rollouts (README, 'Commands')", flush=True)
         data, timing, cfg = montecarlo.run(scn, spec, st["samples"], st["seed"], out,
                                            chunk=st["chunk"], resume=resume, progress=progress,
                                            wait_timeout=wait_timeout, info=info)

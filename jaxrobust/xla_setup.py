@@ -98,6 +98,12 @@ def compile_cache_dir(environ=None) -> str | None:
     return os.path.join(base, "jaxrobust", "xla")
 
 
+def small_calls(environ=None) -> bool:
+    """Whether ``XLA_FLAGS`` asks for small calls (:data:`SMALL_CALL_OPTION`'s threshold)."""
+    flags = (os.environ if environ is None else environ).get("XLA_FLAGS", "")
+    return "xla_cpu_small_while_loop_byte_threshold" in flags
+
+
 def host_devices(environ=None) -> int:
     """The host devices XLA:CPU will create, read from ``XLA_FLAGS`` (1 when unset)."""
     flags = (os.environ if environ is None else environ).get("XLA_FLAGS", "")

@@ -90,10 +90,17 @@ def test_long_studies_compile_their_loops_as_small_calls():
     """``montecarlo`` studies of >= LONG_RUN_SAMPLE_STEPS sample-steps (their resolved
     samples x RK4 steps) start XLA with the small-call option; nothing else does, and a
     user's own backend options are kept."""
-    from jaxrobust.xla_setup import LONG_RUN_SAMPLE_STEPS, SMALL_CALL_OPTION, configure_host
+    from jaxrobust.xla_setup import (
+        LONG_RUN_SAMPLE_STEPS,
+        SMALL_CALL_OPTION,
+        configure_host,
+        small_calls,
+    )
     one = "--xla_force_host_platform_device_count=1"
-    assert configure_host(environ={"XLA_FLAGS": one}, long_run=True) == (
+    env = {"XLA_FLAGS": one}
+    assert configure_host(environ=env, long_run=True) == (
         f"{one} --xla_backend_extra_options={SMALL_CALL_OPTION}")
+    assert small_calls(env) and not small_calls({"XLA_FLAGS": one}) and not small_calls({})
     theirs = {"XLA_FLAGS": f"{one} --xla_backend_extra_options=xla_cpu_flatten_after_fusion"}
     assert configure_host(environ=dict(theirs), long_run=True) == theirs["XLA_FLAGS"]
     assert configure_host(environ={"XLA_FLAGS": one}) == one
