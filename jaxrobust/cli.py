@@ -237,6 +237,11 @@ def _itemsize(args) -> int:
     return 4 if getattr(args, "float32", False) else 8
 
 
+def _n_steps(sim: dict) -> int:
+    """RK4 steps of a resolved ``[simulation]`` table."""
+    return int(round(float(sim["duration"]) / float(sim["dt"])))
+
+
 def check_memory(args, conf: dict, *, traces: str, trace_every: int, batch: int,
                  what: str, reverse: bool = False) -> None:
     """Refuse a run whose memory (:func:`jaxrobust.budget.rollout_bytes`) cannot fit."""
@@ -244,7 +249,7 @@ def check_memory(args, conf: dict, *, traces: str, trace_every: int, batch: int,
     from jaxrobust.config import DOF
     sim = conf["simulation"]
     est = budget.rollout_bytes(n=DOF[conf["robot"]["name"]],
-                               n_steps=int(round(sim["duration"] / sim["dt"])),
+                               n_steps=_n_steps(sim),
                                trace_every=trace_every, traces=traces, batch=batch,
                                itemsize=_itemsize(args), reverse=reverse)
     budget.check(sim, est, what=what, itemsize=_itemsize(args))
@@ -655,9 +660,7 @@ def long_run(args) -> bool:
     if getattr(args, "command", None) != "montecarlo":
         return False
     try:
-        sim = _resolve(args)["simulation"]
-        steps = int(round(float(sim["duration"]) / float(sim["dt"])))
-        return int(args.samples) * steps >= LONG_RUN_SAMPLE_STEPS
+        return int(args.samples) * _n_steps(_resolve(args)["simulation"]) >= LONG_RUN_SAMPLE_STEPS
     except Exception:  # an invalid input: the command reports it
         return False
 

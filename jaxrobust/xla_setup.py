@@ -40,7 +40,8 @@ def cores() -> int:
 # rollouts 72.4 -> 47.8 s (287,244 -> 435,564 sample-steps/s), the compile 30.0 -> 75.5 s,
 # the results equal to round-off (<= 9e-12 relative after 10,000 steps). The compile pays
 # back from ~4e7 sample-steps, so only studies of :data:`LONG_RUN_SAMPLE_STEPS` get it.
-SMALL_CALL_OPTION = "xla_cpu_small_while_loop_byte_threshold=1099511627776"
+_SMALL_CALL_THRESHOLD = "xla_cpu_small_while_loop_byte_threshold"
+SMALL_CALL_OPTION = f"{_SMALL_CALL_THRESHOLD}=1099511627776"
 LONG_RUN_SAMPLE_STEPS = 50_000_000  # samples x RK4 steps (~3 min of rollouts here)
 
 
@@ -101,7 +102,7 @@ def compile_cache_dir(environ=None) -> str | None:
 def small_calls(environ=None) -> bool:
     """Whether ``XLA_FLAGS`` asks for small calls (:data:`SMALL_CALL_OPTION`'s threshold)."""
     flags = (os.environ if environ is None else environ).get("XLA_FLAGS", "")
-    return "xla_cpu_small_while_loop_byte_threshold" in flags
+    return _SMALL_CALL_THRESHOLD in flags
 
 
 def host_devices(environ=None) -> int:
