@@ -35,14 +35,28 @@ def cores() -> int:
 # A long study's loops as XLA:CPU "small calls": its SmallWhileLoopHoisting pass turns every
 # while loop whose one iteration touches fewer bytes than the threshold into one call,
 # compiled as one function, instead of one dispatched kernel per fused loop (~3,500 per RK4
-# step, ~0.26 us each). Measured on `montecarlo --samples 2080 --duration 10 --dt 0.001`
-# (two devices, this 2-core machine, cache off; benchmarks/RESULTS.md, session 18): the
-# rollouts 72.4 -> 47.8 s (287,244 -> 435,564 sample-steps/s), the compile 30.0 -> 75.5 s,
-# the results equal to round-off (<= 9e-12 relative after 10,000 steps). The compile pays
-# back from ~4e7 sample-steps, so only studies of :data:`LONG_RUN_SAMPLE_STEPS` get it.
+# step, ~0.26 us each). The results are equal to round-off (<= 9e-12 relative after 10,000
+# steps; benchmarks/RESULTS.md, sessions 18 and 19).
 _SMALL_CALL_THRESHOLD = "xla_cpu_small_while_loop_byte_threshold"
-SMALL_CALL_OPTION = f"{_SMALL_CALL_THRESHOLD}=1099511627776"
-LONG_RUN_SAMPLE_STEPS = 50_000_000  # samples x RK4 steps (~3 min of rollouts here)
+# LLVM options for those functions (entries of the same --xla_backend_extra_options; XLA
+# hands the entries that do not start with "xla_" to LLVM's command line). One loop
+# function holds thousands of loops, and two of LLVM's passes take time superlinear in a
+# function's size: partial and runtime loop unrolling (``-unroll-*``), which forgets
+# ScalarEvolution's results for the whole function after each unrolled loop (26 % of the
+# Monte Carlo program's compile under `perf`), and CodeGenPrepare (``-disable-cgp``), whose
+# address sinking renumbers a basic block's instructions at each query (18 % of the tuner's
+# loss program, whose 8-sample loops LLVM turns into straight-line code). Without them the
+# Monte Carlo program (chunk 2080, two devices) compiles in ~28 s instead of 47-60 s and runs
+# as fast; the tuner's loss program builds in 33-40 s instead of 99 s and runs 2-3x faster.
+LLVM_OPTIONS = ("-unroll-runtime=false,-unroll-allow-partial=false,-unroll-threshold=0,"
+                "-disable-cgp")
+SMALL_CALL_OPTION = f"{_SMALL_CALL_THRESHOLD}=1099511627776,{LLVM_OPTIONS}"
+# Measured on this 2-core machine (session 19, cache off): `jaxrobust montecarlo` with its
+# defaults (256 samples x 80,000 steps, 2.0e7 sample-steps) took 84 s instead of 143 s
+# (compile 34.1 s instead of 25.6 s, rollouts 502,946 instead of 194,718 sample-steps/s);
+# chunk 2080 gains 1.3x per step. The extra compile (~8-11 s) pays back from ~3e6
+# sample-steps at 128 samples per device and from ~1.3e7 at 1040, hence:
+LONG_RUN_SAMPLE_STEPS = 10_000_000  # samples x RK4 steps
 
 
 def configure_host(devices: int | None = None, environ=None, long_run: bool = False) -> str:

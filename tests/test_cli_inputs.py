@@ -105,10 +105,13 @@ def test_long_studies_compile_their_loops_as_small_calls():
     assert configure_host(environ=dict(theirs), long_run=True) == theirs["XLA_FLAGS"]
     assert configure_host(environ={"XLA_FLAGS": one}) == one
     parse = cli.build_parser().parse_args
-    # The paper's full 20 s at its dt = 2.5e-4 s: 80,000 steps per sample.
-    assert 256 * 80_000 < LONG_RUN_SAMPLE_STEPS <= 1024 * 80_000
-    assert cli.long_run(parse(["montecarlo", "--samples", "1024"]))
-    assert not cli.long_run(parse(["montecarlo"]))  # 256 samples
+    # The defaults: 256 samples of the paper's full 20 s at its dt = 2.5e-4 s (80,000 steps);
+    # benchmarks/mc_rate.py's 4160 samples x 1 s at 1 ms and the stop hook's probe are short.
+    assert 4160 * 1000 < LONG_RUN_SAMPLE_STEPS <= 256 * 80_000
+    assert cli.long_run(parse(["montecarlo"]))
+    assert cli.long_run(parse(["montecarlo", "--samples", "1024", "--duration", "10"]))
+    assert not cli.long_run(parse(["montecarlo", "--samples", "4160", "--duration", "1",
+                                   "--dt", "0.001"]))
     assert not cli.long_run(parse(["montecarlo", "--samples", "1024", "--duration", "1"]))
     assert not cli.long_run(parse(["simulate"]))
     assert not cli.long_run(parse(["montecarlo", "--samples", "4096", "--dt", "-1"]))
