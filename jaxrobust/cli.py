@@ -651,16 +651,20 @@ COMMANDS = {"simulate": cmd_simulate, "selfmotion": cmd_selfmotion,
 
 
 def long_run(args) -> bool:
-    """Whether the command is a Monte Carlo study of at least
-    :data:`jaxrobust.xla_setup.LONG_RUN_SAMPLE_STEPS` sample-steps (samples x RK4 steps of
-    its resolved configuration; no JAX), whose loops then compile as XLA:CPU small calls
-    (:func:`jaxrobust.xla_setup.configure_host`). False for anything the command itself
-    will refuse."""
-    from jaxrobust.xla_setup import LONG_RUN_SAMPLE_STEPS
+    """Whether the command is a Monte Carlo study long enough for XLA:CPU's small calls
+    (:func:`jaxrobust.xla_setup.configure_host`), from its resolved configuration (no JAX):
+    at least :data:`~jaxrobust.xla_setup.LONG_RUN_SAMPLE_STEPS` sample-steps (samples x RK4
+    steps), or at least :data:`~jaxrobust.xla_setup.LONG_RUN_CHUNK_STEPS` RK4 steps summed
+    over its chunks (a few samples over a long horizon: each step of a chunk saves ~0.5 ms of
+    kernel dispatch). False for anything the command itself will refuse."""
+    from jaxrobust.xla_setup import LONG_RUN_CHUNK_STEPS, LONG_RUN_SAMPLE_STEPS
     if getattr(args, "command", None) != "montecarlo":
         return False
     try:
-        return int(args.samples) * _n_steps(_resolve(args)["simulation"]) >= LONG_RUN_SAMPLE_STEPS
+        samples, steps = int(args.samples), _n_steps(_resolve(args)["simulation"])
+        chunks = -(-samples // int(args.chunk))
+        return (samples * steps >= LONG_RUN_SAMPLE_STEPS
+                or chunks * steps >= LONG_RUN_CHUNK_STEPS)
     except Exception:  # an invalid input: the command reports it
         return False
 

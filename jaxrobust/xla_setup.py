@@ -57,6 +57,10 @@ SMALL_CALL_OPTION = f"{_SMALL_CALL_THRESHOLD}=1099511627776,{LLVM_OPTIONS}"
 # chunk 2080 gains 1.3x per step. The extra compile (~8-11 s) pays back from ~3e6
 # sample-steps at 128 samples per device and from ~1.3e7 at 1040, hence:
 LONG_RUN_SAMPLE_STEPS = 10_000_000  # samples x RK4 steps
+# A few samples over a long horizon: 64 samples x 40,000 steps (one chunk) took 65.7 s
+# instead of 70.4 s (rollouts 6.9 s instead of 25.8 s, compile 46.1 s instead of 31.2 s),
+# so the small calls pay back from ~32,000 steps of one chunk:
+LONG_RUN_CHUNK_STEPS = 40_000  # chunks x RK4 steps
 
 
 def configure_host(devices: int | None = None, environ=None, long_run: bool = False) -> str:

@@ -88,9 +88,11 @@ def test_commands_add_one_host_device_per_core_unless_the_flags_name_a_count():
 
 def test_long_studies_compile_their_loops_as_small_calls():
     """``montecarlo`` studies of >= LONG_RUN_SAMPLE_STEPS sample-steps (their resolved
-    samples x RK4 steps) start XLA with the small-call option; nothing else does, and a
+    samples x RK4 steps) or LONG_RUN_CHUNK_STEPS steps over their chunks start XLA with the
+    small-call option; nothing else does, and a
     user's own backend options are kept."""
     from jaxrobust.xla_setup import (
+        LONG_RUN_CHUNK_STEPS,
         LONG_RUN_SAMPLE_STEPS,
         SMALL_CALL_OPTION,
         configure_host,
@@ -113,6 +115,13 @@ def test_long_studies_compile_their_loops_as_small_calls():
     assert not cli.long_run(parse(["montecarlo", "--samples", "4160", "--duration", "1",
                                    "--dt", "0.001"]))
     assert not cli.long_run(parse(["montecarlo", "--samples", "1024", "--duration", "1"]))
+    # A few samples over a long horizon: the steps summed over the chunks count.
+    assert 4160 * 1000 < LONG_RUN_SAMPLE_STEPS and 2 * 1000 < LONG_RUN_CHUNK_STEPS <= 80_000
+    assert cli.long_run(parse(["montecarlo", "--samples", "64", "--duration", "20"]))
+    assert not cli.long_run(parse(["montecarlo", "--samples", "64", "--duration", "4"]))
+    assert cli.long_run(parse(["montecarlo", "--samples", "64", "--duration", "4",
+                               "--chunk", "16"]))  # 4 chunks x 16,000 steps
+    assert not cli.long_run(parse(["montecarlo", "--samples", "64", "--chunk", "0"]))
     assert not cli.long_run(parse(["simulate"]))
     assert not cli.long_run(parse(["montecarlo", "--samples", "4096", "--dt", "-1"]))
 
