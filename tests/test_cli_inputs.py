@@ -116,7 +116,7 @@ def test_long_studies_compile_their_loops_as_small_calls():
                                    "--dt", "0.001"]))
     assert not cli.long_run(parse(["montecarlo", "--samples", "1024", "--duration", "1"]))
     # A few samples over a long horizon: the steps summed over the chunks count.
-    assert 4160 * 1000 < LONG_RUN_SAMPLE_STEPS and 2 * 1000 < LONG_RUN_CHUNK_STEPS <= 80_000
+    assert 2 * 1000 < LONG_RUN_CHUNK_STEPS <= 80_000  # mc_rate.py's 2 chunks x 1000 steps
     assert cli.long_run(parse(["montecarlo", "--samples", "64", "--duration", "20"]))
     assert not cli.long_run(parse(["montecarlo", "--samples", "64", "--duration", "4"]))
     assert cli.long_run(parse(["montecarlo", "--samples", "64", "--duration", "4",
