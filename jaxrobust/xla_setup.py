@@ -117,19 +117,33 @@ def compile_cache_dir(environ=None) -> str | None:
     return os.path.join(base, "jaxrobust", "xla")
 
 
-def small_calls(environ=None) -> bool:
-    """Whether ``XLA_FLAGS`` asks for small calls (:data:`SMALL_CALL_OPTION`'s threshold)."""
+def _flag(name: str, environ=None) -> str | None:
+    """The value of ``--name=...`` in ``XLA_FLAGS`` (its first occurrence), or None."""
     flags = (os.environ if environ is None else environ).get("XLA_FLAGS", "")
-    return _SMALL_CALL_THRESHOLD in flags
+    for part in flags.split():
+        if part.startswith(f"--{name}="):
+            return part.split("=", 1)[1]
+    return None
+
+
+def small_calls(environ=None) -> bool:
+    """Whether ``XLA_FLAGS`` asks for small calls: a positive
+    ``xla_cpu_small_while_loop_byte_threshold`` among its backend options (``=0`` turns
+    XLA's hoisting off)."""
+    for entry in (_flag("xla_backend_extra_options", environ) or "").split(","):
+        key, _, value = entry.partition("=")
+        if key == _SMALL_CALL_THRESHOLD:
+            try:
+                return int(value) > 0
+            except ValueError:
+                return False
+    return False
 
 
 def host_devices(environ=None) -> int:
     """The host devices XLA:CPU will create, read from ``XLA_FLAGS`` (1 when unset)."""
-    flags = (os.environ if environ is None else environ).get("XLA_FLAGS", "")
-    for part in flags.split():
-        if part.startswith("--xla_force_host_platform_device_count="):
-            try:
-                return max(1, int(part.split("=", 1)[1]))
-            except ValueError:
-                return 1
-    return 1
+    value = _flag("xla_force_host_platform_device_count", environ)
+    try:
+        return 1 if value is None else max(1, int(value))
+    except ValueError:
+        return 1

@@ -103,6 +103,8 @@ def test_long_studies_compile_their_loops_as_small_calls():
     assert configure_host(environ=env, long_run=True) == (
         f"{one} --xla_backend_extra_options={SMALL_CALL_OPTION}")
     assert small_calls(env) and not small_calls({"XLA_FLAGS": one}) and not small_calls({})
+    off = f"{one} --xla_backend_extra_options={SMALL_CALL_OPTION.split('=')[0]}=0"
+    assert not small_calls({"XLA_FLAGS": off})  # the README's way to turn them off
     theirs = {"XLA_FLAGS": f"{one} --xla_backend_extra_options=xla_cpu_flatten_after_fusion"}
     assert configure_host(environ=dict(theirs), long_run=True) == theirs["XLA_FLAGS"]
     assert configure_host(environ={"XLA_FLAGS": one}) == one
