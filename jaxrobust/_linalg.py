@@ -137,6 +137,65 @@ def solve_spd(A, b):
     return cho_solve_factored(cholesky(A), b)
 
 
+# ---- One kernel per region (XLA:CPU small calls) ------------------------------------------
+
+# Primitives that XLA:CPU's one-kernel emitter cannot compile (no scatter, sort or FFT in
+# it, and no runtime services: LAPACK custom calls, host callbacks, the RBG generator). A
+# region that holds one of them (at any depth) is left to the default emitters.
+_NOT_IN_SMALL_CALLS = ("scatter", "sort", "fft", "callback", "cholesky", "eigh", "eig", "lu",
+                       "qr", "svd", "householder_product", "triangular_solve", "schur",
+                       "hessenberg", "tridiagonal", "rng_bit_generator", "custom_call")
+
+
+def _jaxprs(value):
+    """The jaxprs held by an equation's parameter (a jaxpr, a closed one, or sequences)."""
+    if hasattr(value, "eqns"):
+        yield value
+    elif hasattr(value, "jaxpr") and hasattr(value.jaxpr, "eqns"):
+        yield value.jaxpr
+    elif isinstance(value, (tuple, list)):
+        for v in value:
+            yield from _jaxprs(v)
+
+
+def _small_call_ok(jaxpr) -> bool:
+    for eqn in jaxpr.eqns:
+        name = eqn.primitive.name
+        if any(bad in name for bad in _NOT_IN_SMALL_CALLS):
+            return False
+        for v in eqn.params.values():
+            if not all(_small_call_ok(j) for j in _jaxprs(v)):
+                return False
+    return True
+
+
+def small_call(f):
+    """``f()`` (no arguments: it closes over its inputs), compiled by XLA:CPU as *one*
+    kernel, a "small call".
+
+    XLA:CPU otherwise compiles every fused loop of a program as a kernel of its own and
+    dispatches them one by one at run time (~3,500 per RK4 step of the Monte Carlo
+    program, a fixed cost per kernel that dominates at small batches). A call tagged
+    ``xla_cpu_small_call`` (and kept from being inlined) becomes one function, emitted
+    by XLA's own loop-hoisting emitter, with the same arithmetic in the same order. Used on
+    a few regions of the closed loop (the law, the plant, the step's metrics), each
+    compiled separately, so no single function gets large: the Monte Carlo program compiles
+    as fast as with one kernel per loop and runs 1.3-1.4x faster per sample-step
+    (``benchmarks/RESULTS.md``, session 20). Off other backends, and for a region holding a
+    primitive the one-kernel emitter lacks, this is just ``f()``.
+    """
+    if jax.default_backend() != "cpu":
+        return f()
+    from jax.experimental.xla_metadata import set_xla_metadata
+
+    g = jax.jit(f)
+    with set_xla_metadata(xla_cpu_small_call="true", inlineable="false"):
+        # Traced once: the call below finds this trace in jit's cache.
+        if _small_call_ok(g.trace().jaxpr.jaxpr):
+            return g()
+    return f()
+
+
 # ---- Scalar-level algebra (see the module docstring) -------------------------------------
 
 

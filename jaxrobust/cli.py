@@ -467,10 +467,6 @@ def _monte_carlo(scn, spec, st: dict, out: Path, *, merge_only: bool = False,
               f"({scn.controller.task} task), plant set {spec.plant_set}, uncertainty "
               f"{st['uncertainty']:.0%}, seed {st['seed']}, {job}{len(jax.local_devices())} "
               f"device(s) -> {out}", flush=True)
-        from jaxrobust.xla_setup import small_calls
-        if small_calls():
-            print("the loops compile as XLA:CPU small calls: a longer compile, faster "
-                  "rollouts (README, 'Commands')", flush=True)
         data, timing, cfg = montecarlo.run(scn, spec, st["samples"], st["seed"], out,
                                            chunk=st["chunk"], resume=resume, progress=progress,
                                            wait_timeout=wait_timeout, info=info)
@@ -650,36 +646,16 @@ COMMANDS = {"simulate": cmd_simulate, "selfmotion": cmd_selfmotion,
             "worstcase": cmd_worstcase, "compare": cmd_compare}
 
 
-def long_run(args) -> bool:
-    """Whether the command is a Monte Carlo study long enough for XLA:CPU's small calls
-    (:func:`jaxrobust.xla_setup.configure_host`), from its resolved configuration (no JAX):
-    at least :data:`~jaxrobust.xla_setup.LONG_RUN_SAMPLE_STEPS` sample-steps (samples x RK4
-    steps), or at least :data:`~jaxrobust.xla_setup.LONG_RUN_CHUNK_STEPS` RK4 steps summed
-    over its chunks (a few samples over a long horizon: each step of a chunk saves ~0.5 ms of
-    kernel dispatch). False for anything the command itself will refuse."""
-    from jaxrobust.xla_setup import LONG_RUN_CHUNK_STEPS, LONG_RUN_SAMPLE_STEPS
-    if getattr(args, "command", None) != "montecarlo":
-        return False
-    try:
-        samples, steps = int(args.samples), _n_steps(_resolve(args)["simulation"])
-        chunks = -(-samples // int(args.chunk))
-        return (samples * steps >= LONG_RUN_SAMPLE_STEPS
-                or chunks * steps >= LONG_RUN_CHUNK_STEPS)
-    except Exception:  # an invalid input: the command reports it
-        return False
-
-
-def start_jax(float64: bool = True, long_run: bool = False):
+def start_jax(float64: bool = True):
     """Start JAX as the command-line tools (and the sweep scripts) run it; returns ``jax``.
 
     One XLA host device per core unless the user's ``XLA_FLAGS`` says otherwise
     (:func:`jaxrobust.xla_setup.configure_host`, before the CPU backend starts), float64
     unless ``float64=False``, and JAX's persistent compilation cache in
     :func:`jaxrobust.xla_setup.compile_cache_dir` (unless the user set one or turned it
-    off), so that a rerun of a study loads its programs instead of compiling them.
-    ``long_run``: a study long enough for XLA:CPU's small calls (:func:`long_run`)."""
+    off), so that a rerun of a study loads its programs instead of compiling them."""
     from jaxrobust.xla_setup import compile_cache_dir, configure_host
-    configure_host(long_run=long_run)
+    configure_host()
     import jax
     jax.config.update("jax_enable_x64", float64)
     cache = compile_cache_dir()
@@ -690,7 +666,7 @@ def start_jax(float64: bool = True, long_run: bool = False):
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    start_jax(float64=not getattr(args, "float32", False), long_run=long_run(args))
+    start_jax(float64=not getattr(args, "float32", False))
     from jaxrobust.config import ConfigError
     from jaxrobust.distributed import DistributedError
     try:

@@ -335,12 +335,16 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
         if meas is not None:
             q = [a + b for a, b in zip(q, meas[0], strict=True)]
             qd = [a + b for a, b in zip(qd, meas[1], strict=True)]
-        return ctl.law(model, ctl.prepare(model), gains, ctrl, traj, t, q, qd, phi_d, e_ref,
-                       obstacles)
+        return la.small_call(lambda: ctl.law(model, ctl.prepare(model), gains, ctrl, traj, t,
+                                             q, qd, phi_d, e_ref, obstacles))
 
     def plant_at(t, q, qd, tau, c):
         """``qdd`` of the true plant under ``tau`` (n scalars) and the disturbance, with
-        what the (29) check reuses: its frames, inertials, friction and ``xi_d(t)``."""
+        what the (29) check reuses: its frames, inertials, friction and ``xi_d(t)``; one
+        small call (:func:`jaxrobust._linalg.small_call`), as the law is."""
+        return la.small_call(lambda: _plant_at(t, q, qd, tau, c))
+
+    def _plant_at(t, q, qd, tau, c):
         ch = c.chain if (shared and c is not None) else kinematics.chain(plant, q)
         inert = dynamics.inertials(pdyn, ch)
         F = dynamics.friction_terms(pdyn, qd)
@@ -403,7 +407,8 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
                     qdd, parts = plant_at(t_i, q_i, qd_i, c.tau, c)
                     mqd = qd_i if meas_qd is None else [a + b for a, b in
                                                         zip(qd_i, meas_qd, strict=True)]
-                    return list(c.tau), qdd, stage1(c, qd_i, parts, mqd, first_step)
+                    return list(c.tau), qdd, la.small_call(
+                        lambda: stage1(c, qd_i, parts, mqd, first_step))
 
                 def later_stage(_):
                     qdd, _ = plant_at(t_i, q_i, qd_i, tau_held, None)
@@ -415,8 +420,10 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
                 qdd, parts = plant_at(t_i, q_i, qd_i, c.tau, c)
                 mqd = qd_i if meas_qd is None else [a + b for a, b in
                                                     zip(qd_i, meas_qd, strict=True)]
-                s1 = jax.lax.cond(i == 0, lambda _: stage1(c, qd_i, parts, mqd, first_step),
-                                  lambda _: s1, None)
+                s1 = jax.lax.cond(
+                    i == 0,
+                    lambda _: la.small_call(lambda: stage1(c, qd_i, parts, mqd, first_step)),
+                    lambda _: s1, None)
             dphi = list(quat.derivative_entries(phi_i, traj.angular_velocity(t_i)))
             k_i = (list(qd_i), list(qdd), dphi)
             k_sum = axpy(weights[i], k_i, k_sum)
@@ -447,8 +454,6 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
             return _step(state, k, t)
 
     def _step(state: State, k, t):
-        j_in = k % cfg.trace_every  # position inside the trace interval
-        tau_max, q_min, q_max = limits()
         if noise is not None:
             kq, kqd = jax.random.split(jax.random.fold_in(key, k))
             mq = noise.q * jax.random.normal(kq, (n,), dtype)
@@ -458,7 +463,13 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
             meas = None
         x = (state.q, state.qd, state.phi_d)
         x_new, c1 = rk4(t, x, state.e_ref, meas, s1_zero, None if noise is not None else k == 0)
+        return la.small_call(lambda: _judge(state, k, t, x, x_new, c1)), None
 
+    def _judge(state: State, k, t, x, x_new, c1) -> State:
+        """The step's metrics, status and trace row, from its stage-1 law ``c1`` and the
+        new state ``x_new`` (one small call)."""
+        j_in = k % cfg.trace_every  # position inside the trace interval
+        tau_max, q_min, q_max = limits()
         # Metrics of the state at t (stage 1 of this step).
         q, qd = state.q, state.qd
         after = t >= cfg.settle_time
@@ -555,7 +566,7 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
         if noise is None:  # the control at t = 0 (z0, V0, phi0), from the first step
             first = jax.tree_util.tree_map(lambda a, b: jnp.where(k == 0, a, b),
                                            (c1.z_n, c1.e_phi, c1.V), first)
-        return State(*x_out, e_ref_out, new_acc, new_status, t_fail, first, row), None
+        return State(*x_out, e_ref_out, new_acc, new_status, t_fail, first, row)
 
     def health(q):
         """``(sigma_min(J), sqrt(det(J J^T)))`` of the plant's task Jacobian at ``q``."""
@@ -577,7 +588,7 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
         row = state.row
         # Kinematic health at trace points only (an eigen-decomposition per step is costly).
         with la.runtime_unit(la.unit_of(j.astype(dtype))):
-            sig, manip = health(state.q)
+            sig, manip = la.small_call(lambda: health(state.q))
         running = (state.status & cfg.stop_mask) == 0
         sing = jnp.where(running & (sig < cfg.sigma_min), SINGULAR, 0).astype(jnp.int32)
         new_status = state.status | sing

@@ -109,6 +109,9 @@ def auxiliary_velocity(robot: Robot, q, names: tuple[str, ...], weights, k, *,
     w = weights
     if adaptive_joint_limits and "joint_limits" in names:
         i = names.index("joint_limits")
-        raised = w.at[i].set(w[i] / jnp.maximum(values[i], h_floor))
+        # A select, not ``w.at[i].set``: no scatter in the law, which compiles as one
+        # small call (jaxrobust._linalg.small_call).
+        raised = jnp.where(jnp.arange(w.shape[0]) == i,
+                           w[i] / jnp.maximum(values[i], h_floor), w)
         w = raised * (jnp.sum(w) / jnp.sum(raised))
     return k * sum(w[i] * grads[i] for i in range(len(names)))

@@ -11,6 +11,8 @@ plain text: where the tools keep JAX's persistent compilation cache
   splits each chunk over every local device with ``jax.shard_map``) would leave
   the other cores idle (measured: 1.9-2.1x the sample-steps/s on two cores,
   ``benchmarks/RESULTS.md``).
+* ``--xla_backend_extra_options=`` :data:`LLVM_OPTIONS`: the closed loop's small calls
+  compile in ~3/4 of the time without two of LLVM's passes.
 
 XLA:CPU's fusion emitters stay on (XLA's default). They used to be switched off here,
 when the array-style engine compiled 1.5-2x faster without them; on the
@@ -32,49 +34,35 @@ def cores() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-# A long study's loops as XLA:CPU "small calls": its SmallWhileLoopHoisting pass turns every
-# while loop whose one iteration touches fewer bytes than the threshold into one call,
-# compiled as one function, instead of one dispatched kernel per fused loop (~3,500 per RK4
-# step, ~0.26 us each). The results are equal to round-off (<= 9e-12 relative after 10,000
-# steps; benchmarks/RESULTS.md, sessions 18 and 19).
-_SMALL_CALL_THRESHOLD = "xla_cpu_small_while_loop_byte_threshold"
-# LLVM options for those functions (entries of the same --xla_backend_extra_options; XLA
-# hands the entries that do not start with "xla_" to LLVM's command line). One loop
-# function holds thousands of loops, and two of LLVM's passes take time superlinear in a
-# function's size: partial and runtime loop unrolling (``-unroll-*``), which forgets
-# ScalarEvolution's results for the whole function after each unrolled loop (26 % of the
-# Monte Carlo program's compile under `perf`), and CodeGenPrepare (``-disable-cgp``), whose
-# address sinking renumbers a basic block's instructions at each query (18 % of the tuner's
-# loss program, whose 8-sample loops LLVM turns into straight-line code). Without them the
-# Monte Carlo program (chunk 2080, two devices) compiles in ~28 s instead of 47-60 s and runs
-# as fast; the tuner's loss program builds in 33-40 s instead of 99 s and runs 2-3x faster.
+# LLVM options for XLA:CPU's "small calls" (:func:`jaxrobust._linalg.small_call`: the law,
+# the plant and the step's metrics each compiled as one function instead of one dispatched
+# kernel per fused loop), entries of ``--xla_backend_extra_options`` (XLA hands the entries
+# that do not start with "xla_" to LLVM's command line). Such a function holds hundreds of
+# loops, and two of LLVM's passes take time superlinear in a function's size: partial and
+# runtime loop unrolling (``-unroll-*``), which forgets ScalarEvolution's results for the
+# whole function after each unrolled loop (26 % of a small-call compile under `perf`), and
+# CodeGenPrepare (``-disable-cgp``), whose address sinking renumbers a basic block's
+# instructions at each query (18 % of the tuner's loss program). Without them the Monte
+# Carlo program (chunk 1388, two devices) compiles in ~25 s instead of ~19 s and runs no
+# faster; the one-kernel-per-loop parts of a program compile and run as before with them
+# (benchmarks/RESULTS.md, sessions 19 and 20).
 LLVM_OPTIONS = ("-unroll-runtime=false,-unroll-allow-partial=false,-unroll-threshold=0,"
                 "-disable-cgp")
-SMALL_CALL_OPTION = f"{_SMALL_CALL_THRESHOLD}=1099511627776,{LLVM_OPTIONS}"
-# Measured on this 2-core machine (session 19, cache off): `jaxrobust montecarlo` with its
-# defaults (256 samples x 80,000 steps, 2.0e7 sample-steps) took 84 s instead of 143 s
-# (compile 34.1 s instead of 25.6 s, rollouts 502,946 instead of 194,718 sample-steps/s);
-# chunk 2080 gains 1.3x per step. The extra compile (~8-11 s) pays back from ~3e6
-# sample-steps at 128 samples per device and from ~1.3e7 at 1040, hence:
-LONG_RUN_SAMPLE_STEPS = 10_000_000  # samples x RK4 steps
-# A few samples over a long horizon: 64 samples x 40,000 steps (one chunk) took 65.7 s
-# instead of 70.4 s (rollouts 6.9 s instead of 25.8 s, compile 46.1 s instead of 31.2 s),
-# so the small calls pay back from ~32,000 steps of one chunk:
-LONG_RUN_CHUNK_STEPS = 40_000  # chunks x RK4 steps
 
 
-def configure_host(devices: int | None = None, environ=None, long_run: bool = False) -> str:
+def configure_host(devices: int | None = None, environ=None) -> str:
     """Add this project's XLA:CPU flags to ``environ["XLA_FLAGS"]`` (default
     ``os.environ``) unless they are already set; returns the resulting flags.
-    ``devices``: host devices to create (default :func:`cores`); ``long_run``: also
-    :data:`SMALL_CALL_OPTION` (unless the flags already name backend options)."""
+    ``devices``: host devices to create (default :func:`cores`). The flags: the device
+    count and ``--xla_backend_extra_options=`` :data:`LLVM_OPTIONS` (unless the flags
+    already name backend options)."""
     env = os.environ if environ is None else environ
     flags = env.get("XLA_FLAGS", "")
     extra = []
     if "xla_force_host_platform_device_count" not in flags:
         extra.append(f"--xla_force_host_platform_device_count={devices or cores()}")
-    if long_run and "xla_backend_extra_options" not in flags:
-        extra.append(f"--xla_backend_extra_options={SMALL_CALL_OPTION}")
+    if "xla_backend_extra_options" not in flags:
+        extra.append(f"--xla_backend_extra_options={LLVM_OPTIONS}")
     if extra:
         env["XLA_FLAGS"] = " ".join([flags, *extra]).strip()
     return env.get("XLA_FLAGS", "")
@@ -124,20 +112,6 @@ def _flag(name: str, environ=None) -> str | None:
         if part.startswith(f"--{name}="):
             return part.split("=", 1)[1]
     return None
-
-
-def small_calls(environ=None) -> bool:
-    """Whether ``XLA_FLAGS`` asks for small calls: a positive
-    ``xla_cpu_small_while_loop_byte_threshold`` among its backend options (``=0`` turns
-    XLA's hoisting off)."""
-    for entry in (_flag("xla_backend_extra_options", environ) or "").split(","):
-        key, _, value = entry.partition("=")
-        if key == _SMALL_CALL_THRESHOLD:
-            try:
-                return int(value) > 0
-            except ValueError:
-                return False
-    return False
 
 
 def host_devices(environ=None) -> int:

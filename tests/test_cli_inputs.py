@@ -76,56 +76,28 @@ def test_compile_cache_folder_follows_the_environment(tmp_path):
 
 
 def test_commands_add_one_host_device_per_core_unless_the_flags_name_a_count():
-    from jaxrobust.xla_setup import configure_host, cores
+    from jaxrobust.xla_setup import LLVM_OPTIONS, configure_host, cores
     env = {"XLA_FLAGS": "--xla_cpu_enable_fast_math=false"}
     flags = configure_host(environ=env)
+    llvm = f" --xla_backend_extra_options={LLVM_OPTIONS}"
     assert flags == env["XLA_FLAGS"] == (
-        f"--xla_cpu_enable_fast_math=false --xla_force_host_platform_device_count={cores()}")
-    assert configure_host(devices=3, environ={})[-2:] == "=3"
+        f"--xla_cpu_enable_fast_math=false --xla_force_host_platform_device_count={cores()}"
+        + llvm)
+    assert configure_host(devices=3, environ={}).split()[0][-2:] == "=3"
     mine = {"XLA_FLAGS": "--xla_force_host_platform_device_count=1"}
-    assert configure_host(environ=mine) == "--xla_force_host_platform_device_count=1"
+    assert configure_host(environ=mine) == "--xla_force_host_platform_device_count=1" + llvm
 
 
-def test_long_studies_compile_their_loops_as_small_calls():
-    """``montecarlo`` studies of >= LONG_RUN_SAMPLE_STEPS sample-steps (their resolved
-    samples x RK4 steps) or LONG_RUN_CHUNK_STEPS steps over their chunks start XLA with the
-    small-call option; nothing else does, and a
-    user's own backend options are kept."""
-    from jaxrobust.xla_setup import (
-        LONG_RUN_CHUNK_STEPS,
-        LONG_RUN_SAMPLE_STEPS,
-        SMALL_CALL_OPTION,
-        configure_host,
-        small_calls,
-    )
+def test_the_llvm_options_of_the_small_calls_are_added_unless_the_user_set_backend_options():
+    """``configure_host`` adds ``--xla_backend_extra_options=LLVM_OPTIONS`` (for the closed
+    loop's small calls) and keeps a user's own backend options."""
+    from jaxrobust.xla_setup import LLVM_OPTIONS, configure_host
     one = "--xla_force_host_platform_device_count=1"
-    env = {"XLA_FLAGS": one}
-    assert configure_host(environ=env, long_run=True) == (
-        f"{one} --xla_backend_extra_options={SMALL_CALL_OPTION}")
-    assert small_calls(env) and not small_calls({"XLA_FLAGS": one}) and not small_calls({})
-    off = f"{one} --xla_backend_extra_options={SMALL_CALL_OPTION.split('=')[0]}=0"
-    assert not small_calls({"XLA_FLAGS": off})  # the README's way to turn them off
+    assert configure_host(environ={"XLA_FLAGS": one}) == (
+        f"{one} --xla_backend_extra_options={LLVM_OPTIONS}")
     theirs = {"XLA_FLAGS": f"{one} --xla_backend_extra_options=xla_cpu_flatten_after_fusion"}
-    assert configure_host(environ=dict(theirs), long_run=True) == theirs["XLA_FLAGS"]
-    assert configure_host(environ={"XLA_FLAGS": one}) == one
-    parse = cli.build_parser().parse_args
-    # The defaults: 256 samples of the paper's full 20 s at its dt = 2.5e-4 s (80,000 steps);
-    # benchmarks/mc_rate.py's 4160 samples x 1 s at 1 ms and the stop hook's probe are short.
-    assert 4160 * 1000 < LONG_RUN_SAMPLE_STEPS <= 256 * 80_000
-    assert cli.long_run(parse(["montecarlo"]))
-    assert cli.long_run(parse(["montecarlo", "--samples", "1024", "--duration", "10"]))
-    assert not cli.long_run(parse(["montecarlo", "--samples", "4160", "--duration", "1",
-                                   "--dt", "0.001"]))
-    assert not cli.long_run(parse(["montecarlo", "--samples", "1024", "--duration", "1"]))
-    # A few samples over a long horizon: the steps summed over the chunks count.
-    assert 2 * 1000 < LONG_RUN_CHUNK_STEPS <= 80_000  # mc_rate.py's 2 chunks x 1000 steps
-    assert cli.long_run(parse(["montecarlo", "--samples", "64", "--duration", "20"]))
-    assert not cli.long_run(parse(["montecarlo", "--samples", "64", "--duration", "4"]))
-    assert cli.long_run(parse(["montecarlo", "--samples", "64", "--duration", "4",
-                               "--chunk", "16"]))  # 4 chunks x 16,000 steps
-    assert not cli.long_run(parse(["montecarlo", "--samples", "64", "--chunk", "0"]))
-    assert not cli.long_run(parse(["simulate"]))
-    assert not cli.long_run(parse(["montecarlo", "--samples", "4096", "--dt", "-1"]))
+    assert configure_host(environ=dict(theirs)) == theirs["XLA_FLAGS"]
+    assert all(o.startswith("-") and not o.startswith("-xla") for o in LLVM_OPTIONS.split(","))
 
 
 def test_gradient_sensitivity_flag_is_checked_at_the_boundary(capsys, tmp_path, no_build):

@@ -110,7 +110,7 @@ def test_run_resume_and_two_devices_draw_the_same_samples(scn, spec, tmp_path):
     """)
     env = dict(os.environ, XLA_FLAGS=os.environ.get("XLA_FLAGS", "")
                + " --xla_force_host_platform_device_count=2"
-               + f" --xla_backend_extra_options={xla_setup.SMALL_CALL_OPTION}")
+               + f" --xla_backend_extra_options={xla_setup.LLVM_OPTIONS}")
     subprocess.run([sys.executable, "-c", code], check=True, env=env, timeout=600)
     data3 = io.merge(out2, 6, 8)
     # worst_*: one entry per chunk, so they depend on the chunking; the run's worst
