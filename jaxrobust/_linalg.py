@@ -142,9 +142,15 @@ def solve_spd(A, b):
 # Primitives that XLA:CPU's one-kernel emitter cannot compile (no scatter, sort or FFT in
 # it, and no runtime services: LAPACK custom calls, host callbacks, the RBG generator). A
 # region that holds one of them (at any depth) is left to the default emitters.
-_NOT_IN_SMALL_CALLS = ("scatter", "sort", "fft", "callback", "cholesky", "eigh", "eig", "lu",
-                       "qr", "svd", "householder_product", "triangular_solve", "schur",
-                       "hessenberg", "tridiagonal", "rng_bit_generator", "custom_call")
+_NOT_IN_SMALL_CALLS = frozenset((
+    "sort", "fft", "cholesky", "eigh", "eig", "lu", "lu_pivots_to_permutation", "qr", "svd",
+    "householder_product", "geqrf", "geqp3", "triangular_solve", "schur", "hessenberg",
+    "tridiagonal", "tridiagonal_solve", "rng_bit_generator", "ffi_call"))
+
+
+def _primitive_ok(name: str) -> bool:
+    return not (name in _NOT_IN_SMALL_CALLS or name.startswith("scatter")
+                or name.endswith("callback"))
 
 
 def _jaxprs(value):
@@ -160,8 +166,7 @@ def _jaxprs(value):
 
 def _small_call_ok(jaxpr) -> bool:
     for eqn in jaxpr.eqns:
-        name = eqn.primitive.name
-        if any(bad in name for bad in _NOT_IN_SMALL_CALLS):
+        if not _primitive_ok(eqn.primitive.name):
             return False
         for v in eqn.params.values():
             if not all(_small_call_ok(j) for j in _jaxprs(v)):

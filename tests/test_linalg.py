@@ -78,3 +78,32 @@ def test_materialize_is_the_identity_and_stays_a_division():
     assert " divide(" in hlo, hlo
     g_t, g_v = jax.grad(lambda t, v: inside(t, v, lambda v: v * v), argnums=(0, 1))(0.25, 1.5)
     assert float(g_t) == 0.0 and float(g_v) == 3.0
+
+
+def test_small_call_tags_a_region_once_and_leaves_out_what_its_emitter_lacks():
+    """``small_call`` returns ``f()`` (bit for bit, derivatives too) as one call tagged
+    ``xla_cpu_small_call`` and kept from inlining, traced once; a region holding a scatter
+    is left untagged. ``sqrt`` must not read as ``qr``, nor ``select_n`` as anything."""
+    x = jnp.asarray([0.3, 1.7, 2.9])
+    traces = []
+
+    def region(v):
+        def f():
+            traces.append(1)
+            return jnp.sqrt(v) * la.sincos(v)[0] + jnp.where(v > 1, v, -v)
+        return la.small_call(f)
+
+    lowered = jax.jit(jax.vmap(region)).lower(x)
+    assert len(traces) == 1
+    text = lowered.as_text()
+    assert 'xla_cpu_small_call = "true"' in text and 'inlineable = "false"' in text
+    plain = jax.jit(jax.vmap(lambda v: jnp.sqrt(v) * la.sincos(v)[0]
+                             + jnp.where(v > 1, v, -v)))
+    np.testing.assert_allclose(np.asarray(jax.jit(jax.vmap(region))(x)), np.asarray(plain(x)),
+                               rtol=1e-15, atol=0)
+    grad = lambda g: jax.grad(lambda v: jnp.sum(g(v)))(x)
+    np.testing.assert_allclose(np.asarray(grad(jax.vmap(region))), np.asarray(grad(plain)),
+                               rtol=1e-15, atol=0)
+    scattered = jax.jit(lambda v: la.small_call(lambda: v.at[1].set(5.0)))
+    assert "xla_cpu_small_call" not in scattered.lower(x).as_text()
+    np.testing.assert_array_equal(np.asarray(scattered(x)), [0.3, 5.0, 2.9])

@@ -93,8 +93,8 @@ def test_run_resume_and_two_devices_draw_the_same_samples(scn, spec, tmp_path):
     with pytest.raises(S.ConfigError, match="other settings"):
         montecarlo.run(scn, spec, 6, 12, out, chunk=4, resume=True, progress=False)
 
-    # The same seed on two forced host devices, chunked otherwise, and the loops compiled as
-    # XLA:CPU small calls (what `montecarlo` does for long studies): the same samples.
+    # The same seed on two forced host devices, chunked otherwise, with the commands' LLVM
+    # options for the small calls (xla_setup.LLVM_OPTIONS): the same samples.
     out2 = tmp_path / "mc2"
     code = textwrap.dedent(f"""
         import jax
@@ -106,7 +106,11 @@ def test_run_resume_and_two_devices_draw_the_same_samples(scn, spec, tmp_path):
         montecarlo.run(scn, spec, 6, 11, {str(out2)!r}, chunk=8, progress=False)
         texts = [p.rollouts.as_text() for p in montecarlo._COMPILED.values()
                  if isinstance(p, montecarlo.Programs)]
-        assert texts and all('xla_cpu_small_call="true"' in t for t in texts)
+        # The law, the plant, the stage-1 checks, the step's metrics and the trace-point
+        # health: each one small call (a region that fell back would run, slower).
+        calls = [sum(" call(" in l and 'xla_cpu_small_call="true"' in l
+                     for l in t.splitlines()) for t in texts]
+        assert texts and all(c >= 5 for c in calls), calls
     """)
     env = dict(os.environ, XLA_FLAGS=os.environ.get("XLA_FLAGS", "")
                + " --xla_force_host_platform_device_count=2"

@@ -251,11 +251,14 @@ def link_inertials(robot: Robot):
     I_p = robot.tool_R @ robot.payload_inertia @ robot.tool_R.T
     m, c, I = merge_bodies(robot.mass[-1], robot.com[-1], robot.inertia[-1],
                            robot.payload_mass, c_p, I_p)
-    # jnp.asarray: the leaves may be NumPy arrays (a Robot built or edited by hand).
-    mass = jnp.asarray(robot.mass).at[-1].set(m)
-    com = jnp.asarray(robot.com).at[-1].set(c)
-    inertia = jnp.asarray(robot.inertia).at[-1].set(I)
-    return mass, com, inertia
+    # jnp.asarray: the leaves may be NumPy arrays (a Robot built or edited by hand). A
+    # concatenation, not ``.at[-1].set``: no scatter in the control law, which compiles as
+    # one small call (jaxrobust._linalg.small_call).
+    def last(x, v):
+        x = jnp.asarray(x)
+        return jnp.concatenate([x[:-1], jnp.asarray(v, x.dtype)[None]])
+
+    return last(robot.mass, m), last(robot.com, c), last(robot.inertia, I)
 
 
 def physical_checks(robot: Robot) -> dict:
