@@ -300,6 +300,9 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
     there XLA reads each scalar inside the fused loops that use it, where a scalar
     prepared before the loops is a loop operand of its own, one compiled kernel each
     (~150 of the Monte Carlo program's kernels, ``benchmarks/RESULTS.md``, session 15).
+    The law, the plant, the stage-1 checks, the step's metrics and the trace-point health
+    are each one XLA:CPU small call (:func:`jaxrobust._linalg.small_call`): one compiled
+    function each, instead of one dispatched kernel per fused loop (session 20).
     """
     dtype = init.q.dtype
     dt = jnp.asarray(cfg.dt, dtype)
