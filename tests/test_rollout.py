@@ -377,3 +377,33 @@ def test_no_gradient_stops_the_derivatives_of_the_checks():
         assert not frozen[name] and not free[name], name
     with pytest.raises(ValueError, match="no_gradient"):
         dataclasses.replace(scn.rollout, no_gradient=("metrics",))
+
+
+def test_reverse_mode_compiles_at_the_commands_flags():
+    """A reverse-mode gradient through the rollout (``checkpoint=True``, as worstcase, dgsm
+    and the reverse tuner gradient build it) compiles and runs at the flags the commands
+    use, not the tests' (XLA:CPU aborted the process compiling transposed small calls
+    there; the tests' optimisation level 0 compiled them)."""
+    import os
+    import subprocess
+    import sys
+    import textwrap
+
+    from jaxrobust import xla_setup
+    code = textwrap.dedent("""
+        import dataclasses
+        import jax
+        jax.config.update("jax_enable_x64", True)
+        from jaxrobust import rollout, scenario
+        scn = scenario.load(overrides={"simulation": {"duration": 0.04, "dt": 1e-3}})
+        cfg = dataclasses.replace(scn.rollout, checkpoint=True, traces="none")
+        def cost(s):
+            g = dataclasses.replace(scn.gains, K_p=scn.gains.K_p * s)
+            return rollout.rollout(scn.plant, scn.model, g, scn.trajectory, scn.disturbance,
+                                   scn.init, cfg, scn.controller).metrics.tracking_cost
+        g = float(jax.jit(jax.grad(cost))(1.0))
+        assert g == g and g != 0.0, g
+    """)
+    flags = xla_setup.configure_host(devices=1, environ={})
+    env = dict(os.environ, XLA_FLAGS=flags)
+    subprocess.run([sys.executable, "-c", code], check=True, env=env, timeout=600)
