@@ -183,11 +183,16 @@ def small_call(f):
     program, a fixed cost per kernel that dominates at small batches). A call tagged
     ``xla_cpu_small_call`` (and kept from being inlined) becomes one function, emitted
     by XLA's own loop-hoisting emitter, with the same arithmetic in the same order. Used on
-    a few regions of the closed loop (the law, the plant, the step's metrics), each
-    compiled separately, so no single function gets large: the Monte Carlo program compiles
-    as fast as with one kernel per loop and runs 1.3-1.4x faster per sample-step
-    (``benchmarks/RESULTS.md``, session 20). Off other backends, and for a region holding a
-    primitive the one-kernel emitter lacks, this is just ``f()``.
+    five regions of the closed loop (the law, the plant, the stage-1 checks, the step's
+    metrics, the trace-point health), each compiled separately, so no single function gets
+    large: the Monte Carlo program compiles as fast as with one kernel per loop and runs
+    1.15-5x faster per sample-step, most at small batches (``benchmarks/RESULTS.md``,
+    session 20). Off other backends, and for a region holding a primitive the one-kernel
+    emitter lacks, this is just ``f()``.
+
+    Not for code that reverse mode will transpose: jaxlib 0.10.2's XLA:CPU aborts the
+    process compiling a transposed small call at the commands' flags (the rollout takes
+    none under ``checkpoint=True``). Forward mode (``jvp``) is fine.
     """
     if jax.default_backend() != "cpu":
         return f()

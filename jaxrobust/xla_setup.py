@@ -34,8 +34,8 @@ def cores() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-# LLVM options for XLA:CPU's "small calls" (:func:`jaxrobust._linalg.small_call`: the law,
-# the plant and the step's metrics each compiled as one function instead of one dispatched
+# LLVM options for XLA:CPU's "small calls" (:func:`jaxrobust._linalg.small_call`: five
+# regions of the closed loop, each compiled as one function instead of one dispatched
 # kernel per fused loop), entries of ``--xla_backend_extra_options`` (XLA hands the entries
 # that do not start with "xla_" to LLVM's command line). Such a function holds hundreds of
 # loops, and two of LLVM's passes take time superlinear in a function's size: partial and

@@ -89,12 +89,10 @@ def test_commands_add_one_host_device_per_core_unless_the_flags_name_a_count():
 
 
 def test_the_llvm_options_of_the_small_calls_are_added_unless_the_user_set_backend_options():
-    """``configure_host`` adds ``--xla_backend_extra_options=LLVM_OPTIONS`` (for the closed
-    loop's small calls) and keeps a user's own backend options."""
+    """``configure_host`` keeps a user's own backend options instead of adding
+    ``LLVM_OPTIONS`` (added otherwise: the test above), which are LLVM's own options."""
     from jaxrobust.xla_setup import LLVM_OPTIONS, configure_host
     one = "--xla_force_host_platform_device_count=1"
-    assert configure_host(environ={"XLA_FLAGS": one}) == (
-        f"{one} --xla_backend_extra_options={LLVM_OPTIONS}")
     theirs = {"XLA_FLAGS": f"{one} --xla_backend_extra_options=xla_cpu_flatten_after_fusion"}
     assert configure_host(environ=dict(theirs)) == theirs["XLA_FLAGS"]
     assert all(o.startswith("-") and not o.startswith("-xla") for o in LLVM_OPTIONS.split(","))
