@@ -23,6 +23,7 @@ import contextlib
 import threading
 
 import jax
+import jax.extend
 import jax.numpy as jnp
 import numpy as np
 
@@ -165,14 +166,24 @@ def _jaxprs(value):
             yield from _jaxprs(v)
 
 
-def _small_call_ok(jaxpr) -> bool:
+# Primitives whose transposes the one-kernel emitter cannot compile (a gather's is a
+# scatter): a region holding one keeps the default emitters for its backward pass.
+_NOT_TRANSPOSED_IN_SMALL_CALLS = frozenset(("gather", "dynamic_slice", "dynamic_update_slice",
+                                            "select_and_gather_add", "reduce_window"))
+
+
+def _small_call_ok(jaxpr, ok=_primitive_ok) -> bool:
     for eqn in jaxpr.eqns:
-        if not _primitive_ok(eqn.primitive.name):
+        if not ok(eqn.primitive.name):
             return False
         for v in eqn.params.values():
-            if not all(_small_call_ok(j) for j in _jaxprs(v)):
+            if not all(_small_call_ok(j, ok) for j in _jaxprs(v)):
                 return False
     return True
+
+
+def _transpose_ok(name: str) -> bool:
+    return _primitive_ok(name) and name not in _NOT_TRANSPOSED_IN_SMALL_CALLS
 
 
 def _built_inside(c) -> bool:
@@ -191,6 +202,46 @@ def _from_entries(c):
     d = jnp.result_type(c)
     entries = [np.asarray(v, d) for v in np.ravel(np.asarray(c))]
     return jnp.stack(entries).reshape(np.shape(c)) if entries else jnp.zeros(np.shape(c), d)
+
+
+_SMALL_CALL = (("inlineable", "false"), ("xla_cpu_small_call", "true"))  # the call's tag
+
+
+def _differentiable(x) -> bool:
+    return isinstance(x, jax.core.Tracer) and jnp.issubdtype(x.dtype, jnp.inexact)
+
+
+# The identity on an operand of a small call, whose transpose tags the op that computes
+# the operand's cotangent: in reverse mode, the region's transposed call. (The tag's own
+# transpose is the plain identity, so without this the backward pass of every region
+# compiled as one kernel per fused loop.)
+_cotangent_tag_p = jax.extend.core.Primitive("small_call_operand")
+_cotangent_tag_p.def_impl(lambda x: x)
+_cotangent_tag_p.def_abstract_eval(lambda aval: aval)
+
+
+def _cotangent_tagged(x):
+    return _cotangent_tag_p.bind(x)
+
+
+def _cotangent_tag_transpose(ct, _):
+    from jax._src import ad_util
+    from jax._src.xla_metadata import xla_metadata_value_p
+
+    if type(ct) is ad_util.Zero:
+        return (ct,)
+    return (xla_metadata_value_p.bind(ct, xla_metadata_kvs=_SMALL_CALL),)
+
+
+def _register_cotangent_tag():
+    from jax._src.interpreters import ad, batching, mlir
+
+    batching.defvectorized(_cotangent_tag_p)
+    ad.deflinear2(_cotangent_tag_p, _cotangent_tag_transpose)
+    mlir.register_lowering(_cotangent_tag_p, lambda ctx, x: [x])
+
+
+_register_cotangent_tag()
 
 
 def small_call(f):
@@ -216,8 +267,13 @@ def small_call(f):
     loops in the Monte Carlo program instead of 1,337, the same values bit for bit).
     Forward mode (``jvp``) tags the call that computes the region's tangents as well.
 
-    Reverse mode: no transpose is ever tagged (the metadata's transpose is the plain
-    identity), and no call has constants among its operands. ``jit`` passes the concrete
+    Reverse mode: the transposed call is a small call too. Each differentiable operand
+    passes through an identity whose transpose tags the op that computes the operand's
+    cotangent, which is the transposed call (the metadata's own transpose is the plain
+    identity); unless the region holds a primitive whose transpose the emitter lacks
+    (a gather's is a scatter). Measured (``benchmarks/gradients.py --reverse-too``,
+    session 22): the reverse-mode tuning gradient 2.2x faster. No call has constants
+    among its operands. ``jit`` passes the concrete
     arrays a region closes over (the model's tables, where the plant is fixed: a tuning
     loss, a user's gradient) to the call as XLA constants, and jaxlib 0.10.2's XLA:CPU
     aborts the process compiling some such calls of a reverse-mode program at the
@@ -242,8 +298,10 @@ def small_call(f):
         values = [_from_entries(c) if i in inside else next(rest) for i, c in enumerate(consts)]
         return jax.core.eval_jaxpr(jaxpr, values)
 
-    out = jax.tree.unflatten(jax.tree.structure(shapes), jax.jit(region)(
-        *[c for i, c in enumerate(consts) if i not in inside]))
+    operands = [c for i, c in enumerate(consts) if i not in inside]
+    if _small_call_ok(jaxpr, _transpose_ok):
+        operands = [_cotangent_tagged(c) if _differentiable(c) else c for c in operands]
+    out = jax.tree.unflatten(jax.tree.structure(shapes), jax.jit(region)(*operands))
     # Each output the call computes carries the tag to the call's op; not those it
     # forwards from its inputs, whose producer is another op.
     leaves, tree = jax.tree.flatten(out)

@@ -83,8 +83,9 @@ def test_materialize_is_the_identity_and_stays_a_division():
 def test_small_call_tags_a_region_once_and_leaves_out_what_its_emitter_lacks():
     """``small_call`` returns ``f()`` (bit for bit, derivatives too) as one call tagged
     ``xla_cpu_small_call`` and kept from inlining, traced once; nothing inside the region
-    is tagged (jnp's own jits inline as usual), nor is the transpose of reverse mode; the
-    concrete arrays it closes over are built inside it; a region holding a scatter is left
+    is tagged (jnp's own jits inline as usual); reverse mode's transpose is one tagged call
+    too, except for a region holding a gather (its transpose is a scatter); the concrete
+    arrays it closes over are built inside it; a region holding a scatter is left
     untagged. ``sqrt`` must not read as ``qr``, nor ``select_n`` as anything."""
     x = jnp.asarray([0.3, 1.7, 2.9])
     traces = []
@@ -100,14 +101,22 @@ def test_small_call_tags_a_region_once_and_leaves_out_what_its_emitter_lacks():
     text = lowered.as_text()
     tagged = [line for line in text.splitlines() if 'xla_cpu_small_call = "true"' in line]
     assert len(tagged) == 1 and "call @" in tagged[0] and 'inlineable = "false"' in tagged[0]
-    # Reverse mode: the forward call is tagged (its output is used: the value), its
-    # transpose (a call of its own) is not.
+    # Reverse mode: the forward call is tagged (its output is used: the value), and so is
+    # its transpose (a call of its own); nothing else is.
     back = jax.jit(jax.value_and_grad(lambda v: jnp.sum(jax.vmap(region)(v)))).lower(x)
     back = back.as_text()
     calls = [line for line in back.splitlines() if "call @" in line]
-    assert sum('xla_cpu_small_call = "true"' in line for line in calls) == 1
+    assert sum('xla_cpu_small_call = "true"' in line and 'inlineable = "false"' in line
+               for line in calls) == 2, calls
+    assert sum('xla_cpu_small_call' in line for line in back.splitlines()) == 2
+    # A region that gathers: its forward call is tagged, its transpose (a scatter) not.
+    idx = jnp.asarray([2, 0])
+    gathering = lambda v: la.small_call(lambda: jnp.sin(v)[idx] * v[:2])
+    back = jax.jit(jax.value_and_grad(lambda v: jnp.sum(gathering(v)))).lower(x).as_text()
     assert sum('xla_cpu_small_call' in line for line in back.splitlines()) == 1
-    assert len(calls) >= 2, calls
+    np.testing.assert_allclose(np.asarray(jax.grad(lambda v: jnp.sum(gathering(v)))(x)),
+                               np.asarray(jax.grad(lambda v: jnp.sum(jnp.sin(v)[idx] * v[:2]))(x)),
+                               rtol=1e-15, atol=0)
     plain = jax.jit(jax.vmap(lambda v: jnp.sqrt(v) * la.sincos(v)[0]
                              + jnp.where(v > 1, v, -v)))
     np.testing.assert_allclose(np.asarray(jax.jit(jax.vmap(region))(x)), np.asarray(plain(x)),
