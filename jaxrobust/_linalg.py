@@ -244,7 +244,7 @@ def _register_cotangent_tag():
 _register_cotangent_tag()
 
 
-def small_call(f):
+def small_call(f, *, reverse: bool = False):
     """``f()`` (no arguments: it closes over its inputs), compiled by XLA:CPU as *one*
     kernel, a "small call".
 
@@ -270,22 +270,29 @@ def small_call(f):
     Reverse mode: the transposed call is a small call too. Each differentiable operand
     passes through an identity whose transpose tags the op that computes the operand's
     cotangent, which is the transposed call (the metadata's own transpose is the plain
-    identity); unless the region holds a primitive whose transpose the emitter lacks
-    (a gather's is a scatter). Measured (``benchmarks/gradients.py --reverse-too``,
-    session 22): the reverse-mode tuning gradient 2.2x faster. No call has constants
-    among its operands. ``jit`` passes the concrete
+    identity); unless the region holds a primitive whose transpose the emitter lacks (a
+    gather's is a scatter). A region's residuals, though, come from a call of their own
+    when the region is rematerialised (``jax.checkpoint``) and nothing else reads its
+    outputs there, as the plant's in an RK4 stage: no output of that call carries the
+    tag, and it compiles as one kernel per fused loop. ``reverse=True`` avoids that: a
+    ``custom_vjp`` whose residuals are the region's operands and whose backward pass is
+    one small call that recomputes the region and transposes it (no forward mode then).
+    Measured (``benchmarks/gradients.py``'s reverse-mode gradient, session 22): 1.59 s
+    with neither, 0.72-0.78 s with the tagged transposes, 0.40-0.42 s with the plant's
+    ``reverse=True`` as well, the gradients equal to 3e-17.
+
+    No call has constants among its operands. ``jit`` passes the concrete
     arrays a region closes over (the model's tables, where the plant is fixed: a tuning
     loss, a user's gradient) to the call as XLA constants, and jaxlib 0.10.2's XLA:CPU
     aborts the process compiling some such calls of a reverse-mode program at the
     commands' flags ("All or none of the slices should have an explicit index",
     ``ir_emitter.cc``; the calls it stopped on had constant operands; the tests'
     optimisation level 0 compiled them). So the region builds each of them from its
-    entries inside the call, where XLA folds them as it did before (session 21).
+    entries inside the call, where XLA folds them as it did before (session 21). A
+    region with no traced operand is a constant: ``f()`` itself.
     """
     if jax.default_backend() != "cpu":
         return f()
-    from jax.experimental.xla_metadata import set_xla_metadata
-
     closed, shapes = jax.make_jaxpr(f, return_shape=True)()  # traced once
     jaxpr = closed.jaxpr
     if not _small_call_ok(jaxpr):
@@ -299,16 +306,76 @@ def small_call(f):
         return jax.core.eval_jaxpr(jaxpr, values)
 
     operands = [c for i, c in enumerate(consts) if i not in inside]
-    if _small_call_ok(jaxpr, _transpose_ok):
-        operands = [_cotangent_tagged(c) if _differentiable(c) else c for c in operands]
-    out = jax.tree.unflatten(jax.tree.structure(shapes), jax.jit(region)(*operands))
-    # Each output the call computes carries the tag to the call's op; not those it
-    # forwards from its inputs, whose producer is another op.
-    leaves, tree = jax.tree.flatten(out)
+    if not any(isinstance(c, jax.core.Tracer) for c in operands):
+        return f()
     computed = {id(v) for e in jaxpr.eqns for v in e.outvars}
-    leaves = [set_xla_metadata(x, xla_cpu_small_call="true", inlineable="false")
-              if id(v) in computed else x for x, v in zip(leaves, jaxpr.outvars, strict=True)]
-    return jax.tree.unflatten(tree, leaves)
+    is_computed = [id(v) in computed for v in jaxpr.outvars]
+    if reverse:
+        inexact = [jnp.issubdtype(v.aval.dtype, jnp.inexact) for v in jaxpr.outvars]
+        out = _reverse_call(region, operands, is_computed, inexact)
+    else:
+        if _small_call_ok(jaxpr, _transpose_ok):
+            operands = [_cotangent_tagged(c) if _differentiable(c) else c for c in operands]
+        out = _tagged_call(region, operands, is_computed)
+    return jax.tree.unflatten(jax.tree.structure(shapes), out)
+
+
+def _tagged_call(region, operands, is_computed):
+    """``region(*operands)`` as a nested ``jit`` whose call carries the small-call tag:
+    each output the call computes carries it to the call's op; not those it forwards
+    from its inputs, whose producer is another op."""
+    from jax.experimental.xla_metadata import set_xla_metadata
+
+    out = jax.jit(region)(*operands)
+    return [set_xla_metadata(x, xla_cpu_small_call="true", inlineable="false") if c else x
+            for x, c in zip(out, is_computed, strict=True)]
+
+
+def _reverse_call(region, operands, is_computed, inexact):
+    """:func:`_tagged_call` whose reverse-mode derivative is one small call too: the
+    backward pass recomputes the region from its operands inside the call that
+    transposes it, so the residuals of a region are its operands and no call computes
+    residuals alone. No forward mode: a ``custom_vjp``. ``inexact``: which outputs have
+    cotangents."""
+    diff = [_differentiable(c) for c in operands]
+
+    @jax.custom_vjp
+    def call(*ops):
+        return _tagged_call(region, ops, is_computed)
+
+    def fwd(*ops):
+        ops = [o.value for o in ops]
+        return _tagged_call(region, ops, is_computed), ops
+
+    def bwd(ops, cts):
+        # Zero cotangents (outputs the loss does not read) stay symbolic and are built
+        # inside the call: as operands they would be XLA constants (see small_call).
+        zero = [isinstance(c, jax.custom_derivatives.SymbolicZero) for c in cts]
+
+        def along(*d):
+            it = iter(d)
+            full = [next(it) if k else o for o, k in zip(ops, diff, strict=True)]
+            return [y for y, k in zip(region(*full), inexact, strict=True) if k]
+
+        def transposed():
+            primals = [o for o, k in zip(ops, diff, strict=True) if k]
+            _, vjp = jax.vjp(along, *primals)
+            return vjp([jnp.zeros(c.shape, c.dtype) if z else c
+                        for c, z, k in zip(cts, zero, inexact, strict=True) if k])
+
+        it = iter(small_call(transposed))
+        return tuple(next(it) if k else None for k in diff)
+
+    call.defvjp(fwd, bwd, symbolic_zeros=True)
+    return call(*operands)
+
+
+# ---- Scalar-level algebra (see the module docstring) -------------------------------------
+
+
+_UNITS = threading.local()  # per thread: the trace-time stack of runtime ones (runtime_unit)
+
+
 
 
 # ---- Scalar-level algebra (see the module docstring) -------------------------------------

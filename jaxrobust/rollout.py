@@ -96,7 +96,9 @@ class RolloutConfig:
     singularity threshold ``delta``, ``stop_on``: status names that end (freeze) a
     rollout; ``checkpoint``: wrap each RK4 step and each of its stages in
     ``jax.checkpoint``, so reverse-mode gradients store one state per step and
-    recompute the step's internals (memory bounded for long horizons); ``no_gradient``:
+    recompute the step's internals (memory bounded for long horizons; for reverse mode
+    only: the plant's region is then a ``custom_vjp``, which has no forward mode);
+    ``no_gradient``:
     names from :data:`NO_GRADIENT` whose metrics keep their values but pass no derivative
     (``"assumption"``: the (29) check, ``"health"``: ``sigma_min(J)`` and the
     manipulability at trace points), so that a reverse pass for another metric does not
@@ -346,7 +348,12 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
         """``qdd`` of the true plant under ``tau`` (n scalars) and the disturbance, with
         what the (29) check reuses: its frames, inertials, friction and ``xi_d(t)``; one
         small call (:func:`jaxrobust._linalg.small_call`), as the law is."""
-        return la.small_call(lambda: _plant_at(t, q, qd, tau, c))
+        # Under cfg.checkpoint (reverse mode) its backward pass recomputes it inside the call
+        # that transposes it: the stage's rematerialisation reads nothing else of it, so a
+        # call of its residuals alone would compile as one kernel per fused loop (the law's
+        # is read: its torque feeds the plant). Measured: the reverse-mode tuning gradient
+        # 0.76-0.87 s -> 0.40-0.42 s (benchmarks/RESULTS.md, session 22).
+        return la.small_call(lambda: _plant_at(t, q, qd, tau, c), reverse=cfg.checkpoint)
 
     def _plant_at(t, q, qd, tau, c):
         ch = c.chain if (shared and c is not None) else kinematics.chain(plant, q)

@@ -124,6 +124,24 @@ def test_small_call_tags_a_region_once_and_leaves_out_what_its_emitter_lacks():
     grad = lambda g: jax.grad(lambda v: jnp.sum(g(v)))(x)
     np.testing.assert_allclose(np.asarray(grad(jax.vmap(region))), np.asarray(grad(plain)),
                                rtol=1e-15, atol=0)
+    # reverse=True: a custom_vjp whose backward pass is one tagged call that recomputes
+    # the region (under jax.checkpoint, where nothing else would carry the tag); the same
+    # values and gradient, and no forward mode.
+    rev = lambda v: la.small_call(lambda: jnp.sqrt(v) * la.sincos(v)[0], reverse=True)
+    loss = lambda g: (lambda v: jnp.sum(g(v) ** 2))
+    fwd_only = lambda v: jnp.sqrt(v) * la.sincos(v)[0]
+    for r, n_calls in ((False, 2), (True, 1)):
+        # A loss linear in the region: its rematerialised forward feeds only residuals.
+        g = lambda v, r=r: la.small_call(lambda: jnp.sqrt(v) * la.sincos(v)[0], reverse=r)
+        back = jax.jit(jax.grad(jax.checkpoint(lambda v, g=g: jnp.sum(g(v))))).lower(x)
+        calls = [line for line in back.as_text().splitlines() if "call @region" in line]
+        assert len(calls) == n_calls, calls  # plain: a residuals-only call, untagged
+        assert sum('xla_cpu_small_call = "true"' in line for line in calls) == 1, calls
+    np.testing.assert_allclose(np.asarray(jax.grad(loss(rev))(x)),
+                               np.asarray(jax.grad(loss(fwd_only))(x)), rtol=1e-15, atol=0)
+    np.testing.assert_array_equal(np.asarray(jax.jit(rev)(x)), np.asarray(jax.jit(fwd_only)(x)))
+    with pytest.raises(TypeError, match="custom_vjp"):
+        jax.jvp(rev, (x,), (x,))
     # A concrete table the region closes over is built inside the call, not passed to it
     # as a constant operand (XLA:CPU aborted compiling such calls in reverse mode).
     table = np.linspace(0.5, 1.5, 3)
