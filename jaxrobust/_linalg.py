@@ -327,7 +327,7 @@ def _tagged_call(region, operands, is_computed):
     from jax.experimental.xla_metadata import set_xla_metadata
 
     out = jax.jit(region)(*operands)
-    return [set_xla_metadata(x, xla_cpu_small_call="true", inlineable="false") if c else x
+    return [set_xla_metadata(x, **dict(_SMALL_CALL)) if c else x
             for x, c in zip(out, is_computed, strict=True)]
 
 
@@ -343,7 +343,7 @@ def _reverse_call(region, operands, is_computed, inexact):
     def call(*ops):
         return _tagged_call(region, ops, is_computed)
 
-    def fwd(*ops):
+    def fwd(*ops):  # the call itself, not ``call``: a custom_vjp inside its own fwd stays one
         ops = [o.value for o in ops]
         return _tagged_call(region, ops, is_computed), ops
 
@@ -368,14 +368,6 @@ def _reverse_call(region, operands, is_computed, inexact):
 
     call.defvjp(fwd, bwd, symbolic_zeros=True)
     return call(*operands)
-
-
-# ---- Scalar-level algebra (see the module docstring) -------------------------------------
-
-
-_UNITS = threading.local()  # per thread: the trace-time stack of runtime ones (runtime_unit)
-
-
 
 
 # ---- Scalar-level algebra (see the module docstring) -------------------------------------

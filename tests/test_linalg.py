@@ -127,12 +127,12 @@ def test_small_call_tags_a_region_once_and_leaves_out_what_its_emitter_lacks():
     # reverse=True: a custom_vjp whose backward pass is one tagged call that recomputes
     # the region (under jax.checkpoint, where nothing else would carry the tag); the same
     # values and gradient, and no forward mode.
-    rev = lambda v: la.small_call(lambda: jnp.sqrt(v) * la.sincos(v)[0], reverse=True)
-    loss = lambda g: (lambda v: jnp.sum(g(v) ** 2))
     fwd_only = lambda v: jnp.sqrt(v) * la.sincos(v)[0]
+    rev = lambda v: la.small_call(lambda: fwd_only(v), reverse=True)
+    loss = lambda g: (lambda v: jnp.sum(g(v) ** 2))
     for r, n_calls in ((False, 2), (True, 1)):
         # A loss linear in the region: its rematerialised forward feeds only residuals.
-        g = lambda v, r=r: la.small_call(lambda: jnp.sqrt(v) * la.sincos(v)[0], reverse=r)
+        g = lambda v, r=r: la.small_call(lambda: fwd_only(v), reverse=r)
         back = jax.jit(jax.grad(jax.checkpoint(lambda v, g=g: jnp.sum(g(v))))).lower(x)
         calls = [line for line in back.as_text().splitlines() if "call @region" in line]
         assert len(calls) == n_calls, calls  # plain: a residuals-only call, untagged
