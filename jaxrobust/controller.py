@@ -260,12 +260,51 @@ def _reference_velocity(cfg: ControllerConfig, cols, v, g):
     return factor, y, qd_r
 
 
+class Motion(NamedTuple):
+    """The kinematic half of the law at one instant (scalar level, as :class:`Law`): the
+    model's frames at ``q``, the errors, ``qd_r`` of (23) and its time derivative
+    ``qdd_r``, with the task Jacobian's columns and the factor they were solved with."""
+
+    chain: kinematics.Chain
+    e_p: tuple  # 3, m
+    e_phi: tuple  # 4, [e_eta, e_eps]
+    qd_r: list  # n, rad/s
+    qdd_r: list  # n, rad/s^2
+    g: list  # n, rad/s
+    cols: list
+    factor: list
+
+
+class Effort(NamedTuple):
+    """The dynamic half of the law at one instant (scalar level, as :class:`Law`)."""
+
+    tau: list  # n, N m
+    r_q: list  # n, rad/s
+    W_hat: list  # n, N m
+    rho_q: jax.Array  # ()
+    inert: dynamics.Inertials  # the model's, at the motion's frames
+
+
 def law(model: Robot, prep: Prepared, gains: Gains, cfg: ControllerConfig, traj, t, q, qd,
         phi_d, e_ref, obstacles=None) -> Law:
     """The law (28) (or the baseline ``cfg.law``, module docstring: only ``tau`` differs)
     at one instant, at scalar level: ``q, qd`` ``n`` scalars, ``phi_d`` and
     ``e_ref`` 4 scalars; ``model`` is the nominal robot the controller believes, ``prep``
-    its :func:`prepare`.
+    its :func:`prepare`. Its two halves: :func:`motion` (kinematics, ``qd_r``, ``qdd_r``)
+    and :func:`effort` (the model's dynamics and ``tau``), joined by :func:`joined`."""
+    mo = motion(model, prep, gains, cfg, traj, t, q, qd, phi_d, e_ref, obstacles)
+    return joined(mo, effort(prep, gains, cfg, mo, qd))
+
+
+def joined(mo: Motion, ef: Effort) -> Law:
+    """The :class:`Law` of its two halves."""
+    return Law(ef.tau, mo.e_p, mo.e_phi, ef.r_q, mo.qd_r, mo.qdd_r, ef.W_hat, ef.rho_q, mo.g,
+               mo.cols, mo.factor, mo.chain, ef.inert)
+
+
+def motion(model: Robot, prep: Prepared, gains: Gains, cfg: ControllerConfig, traj, t, q, qd,
+           phi_d, e_ref, obstacles=None) -> Motion:
+    """The kinematic half of :func:`law`.
 
     ``qd_r = g + J^T y`` with ``(J J^T + lambda^2 I) y = v - J g`` (that is, ``J^+ v + (I -
     J^+ J) g``, one solve), and its exact time derivative along the motion from the
@@ -277,7 +316,6 @@ def law(model: Robot, prep: Prepared, gains: Gains, cfg: ControllerConfig, traj,
 
     so the factorisation is done once and differentiated by hand.
     """
-    n = model.dof
     dphi_d = quat.derivative_entries(phi_d, traj.angular_velocity(t))
     (cols, v, g), (dcols, dv, dg), (ch, e_p, e_phi) = jax.jvp(
         lambda q_, phi_, t_: _kinematic_terms(model, prep, gains, cfg, traj, q_, phi_, t_,
@@ -292,6 +330,14 @@ def law(model: Robot, prep: Prepared, gains: Gains, cfg: ControllerConfig, traj,
     yd = la.materialize(la.cho_solve_list(factor, rhs))
     JTyd = la.transpose_times_columns(cols, yd)
     qdd_r = la.materialize([a + b + c for a, b, c in zip(dg, Jd_y, JTyd, strict=True)])
+    return Motion(ch, e_p, e_phi, qd_r, qdd_r, g, cols, factor)
+
+
+def effort(prep: Prepared, gains: Gains, cfg: ControllerConfig, mo: Motion, qd) -> Effort:
+    """The dynamic half of :func:`law`: ``W theta_hat`` of (26) on the nominal model at
+    ``mo``'s frames, ``rho_q`` and ``tau``."""
+    ch, e_p, e_phi, qd_r, qdd_r = mo.chain, mo.e_p, mo.e_phi, mo.qd_r, mo.qdd_r
+    n = len(qd_r)
     qd = list(qd)
     r_q = [qd_r[j] - qd[j] for j in range(n)]
     dp = prep.dyn
@@ -301,9 +347,9 @@ def law(model: Robot, prep: Prepared, gains: Gains, cfg: ControllerConfig, traj,
     W_hat = la.materialize([W[j] + F[j] for j in range(n)])
     err = task_error_terms(cfg, e_p, e_phi)
     rho = rho_q(gains, la.safe_norm_seq(r_q + err))
-    tau = la.materialize(_torque(cfg, gains, dp, ch, inert, cols, e_p, e_phi, r_q, qd, qdd_r,
-                                 W_hat, F, rho))
-    return Law(tau, e_p, e_phi, r_q, qd_r, qdd_r, W_hat, rho, g, cols, factor, ch, inert)
+    tau = la.materialize(_torque(cfg, gains, dp, ch, inert, mo.cols, e_p, e_phi, r_q, qd,
+                                 qdd_r, W_hat, F, rho))
+    return Effort(tau, r_q, W_hat, rho, inert)
 
 
 def _torque(cfg: ControllerConfig, gains: Gains, dp, ch, inert, cols, e_p, e_phi, r_q, qd,

@@ -302,10 +302,12 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
     there XLA reads each scalar inside the fused loops that use it, where a scalar
     prepared before the loops is a loop operand of its own, one compiled kernel each
     (~150 of the Monte Carlo program's kernels, ``benchmarks/RESULTS.md``, session 15).
-    The law, the plant, the stage-1 checks, the step's metrics and the trace-point health
-    are each one XLA:CPU small call (:func:`jaxrobust._linalg.small_call`): one compiled
-    function each, instead of one dispatched kernel per fused loop (session 20), in
-    forward, ``jvp`` and reverse mode alike (session 21).
+    The law's two halves (its kinematics and ``qdd_r``: :func:`~jaxrobust.controller.motion`;
+    the model's dynamics and ``tau``: :func:`~jaxrobust.controller.effort`), the plant, the
+    stage-1 checks, the step's metrics and the trace-point health are each one XLA:CPU small
+    call (:func:`jaxrobust._linalg.small_call`): one compiled function each, instead of one
+    dispatched kernel per fused loop (session 20), in forward, ``jvp`` and reverse mode alike
+    (session 21).
     """
     dtype = init.q.dtype
     dt = jnp.asarray(cfg.dt, dtype)
@@ -341,8 +343,13 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
         if meas is not None:
             q = [a + b for a, b in zip(q, meas[0], strict=True)]
             qd = [a + b for a, b in zip(qd, meas[1], strict=True)]
-        return la.small_call(lambda: ctl.law(model, ctl.prepare(model), gains, ctrl, traj, t,
-                                             q, qd, phi_d, e_ref, obstacles))
+        # Two calls, not one: XLA compiles the small calls on its worker threads, and the
+        # whole law was the longest of them (the Monte Carlo program's LLVM work 17.1 -> 14.8
+        # CPU s, its longest function 8.0 -> 4.1 s; benchmarks/RESULTS.md, session 23).
+        mo = la.small_call(lambda: ctl.motion(model, ctl.prepare(model), gains, ctrl, traj, t,
+                                              q, qd, phi_d, e_ref, obstacles))
+        return ctl.joined(mo, la.small_call(lambda: ctl.effort(ctl.prepare(model), gains, ctrl,
+                                                               mo, qd)))
 
     def plant_at(t, q, qd, tau, c):
         """``qdd`` of the true plant under ``tau`` (n scalars) and the disturbance, with
