@@ -370,6 +370,47 @@ def _reverse_call(region, operands, is_computed, inexact):
     return call(*operands)
 
 
+# ---- Batch layout --------------------------------------------------------------------------
+
+
+CACHE_LINE = 64  # bytes
+
+
+def padded_batch(b: int, itemsize: int) -> int:
+    """The batch to compute for ``b`` samples of ``itemsize``-byte values: ``b`` itself, or
+    the next size whose batch vectors fill an odd number of cache lines.
+
+    Under ``vmap`` every scalar of the closed loop is one batch vector, and XLA:CPU lays the
+    hundreds of such vectors of a small call out side by side. When a vector is 2^k cache
+    lines long (``b`` = 512 or 1024 float64), they all start at the same offset modulo the
+    L1 cache's 4 KiB way size, so a fused loop that reads more of them than the cache has
+    ways evicts its own inputs at every element. Measured (the Monte Carlo program, 250
+    steps, two devices, in turn): 512 samples per device 184,000-199,000 sample-steps/s,
+    500 or 520 per device 327,000-357,000; 1024 per device 184,000, 1032 per device 313,000
+    (``benchmarks/RESULTS.md``, session 23). Batches under 1 KiB per vector fit the cache
+    whatever their layout and are left as they are."""
+    nbytes = b * itemsize
+    lines = -(-nbytes // CACHE_LINE)
+    if nbytes < 1024 or lines % 2:
+        return b
+    return (lines + 1) * CACHE_LINE // itemsize
+
+
+def vmap_padded(f, itemsize: int):
+    """``jax.vmap(f, in_axes=(0, None))``, computed on a batch of :func:`padded_batch`
+    samples: the first argument's leading axis is extended with copies of its first sample,
+    whose results are dropped. The other argument is shared by every sample."""
+    def mapped(x, shared):
+        b = jax.tree.leaves(x)[0].shape[0]
+        pad = padded_batch(b, itemsize) - b
+        if pad:
+            x = jax.tree.map(lambda v: jnp.concatenate(
+                [v, jnp.broadcast_to(v[:1], (pad, *v.shape[1:]))]), x)
+        out = jax.vmap(f, in_axes=(0, None))(x, shared)
+        return jax.tree.map(lambda v: v[:b], out) if pad else out
+    return mapped
+
+
 # ---- Scalar-level algebra (see the module docstring) -------------------------------------
 
 

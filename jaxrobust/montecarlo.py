@@ -60,6 +60,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxrobust import _linalg as la
 from jaxrobust import distributed, io, perturb, uub
 from jaxrobust import rollout as ro
 from jaxrobust import scenario as S
@@ -279,9 +280,8 @@ def batch_function(scn: S.Scenario, spec: perturb.Spec, devices):
     """The jitted batch program ``f(variates, arrays)`` (the rollouts: :func:`sample_function`
     over a chunk of samples' :func:`draws`) and the sharding of the variates."""
     one, cfg = sample_function(scn, spec)
-    return _over_samples(
-        lambda v, a: shard_worst(jax.vmap(one, in_axes=(0, None))(v, a), cfg.stop_mask),
-        devices)
+    per_device = la.vmap_padded(one, np.dtype(scn.init.q.dtype).itemsize)
+    return _over_samples(lambda v, a: shard_worst(per_device(v, a), cfg.stop_mask), devices)
 
 
 def mass_function(scn: S.Scenario, spec: perturb.Spec, devices):

@@ -153,3 +153,26 @@ def test_small_call_tags_a_region_once_and_leaves_out_what_its_emitter_lacks():
     scattered = jax.jit(lambda v: la.small_call(lambda: v.at[1].set(5.0)))
     assert "xla_cpu_small_call" not in scattered.lower(x).as_text()
     np.testing.assert_array_equal(np.asarray(scattered(x)), [0.3, 5.0, 2.9])
+
+
+def test_padded_batch_avoids_power_of_two_cache_lines_and_vmap_padded_drops_the_copies():
+    """A batch vector of 2^k cache lines (512 or 1024 float64 samples) is extended to an odd
+    number of lines; small or already odd batches stay. ``vmap_padded`` is ``vmap`` with
+    the shared argument broadcast, bit for bit, on the padded batch."""
+    assert [la.padded_batch(b, 8) for b in (100, 127, 128, 512, 694, 1000, 1024, 2048)] == \
+        [100, 127, 136, 520, 694, 1000, 1032, 2056]
+    assert la.padded_batch(1024, 4) == 1040 and la.padded_batch(200, 4) == 200
+    for b in (512, 694):
+        lines = -(-la.padded_batch(b, 8) * 8 // la.CACHE_LINE)
+        assert lines % 2 == 1
+    f = lambda x, s: (jnp.sin(x["a"]) * s + x["b"][0], jnp.cos(x["b"]))
+    x = {"a": jnp.linspace(0.0, 1.0, 512), "b": jnp.ones((512, 3)) * jnp.arange(512.0)[:, None]}
+    s = jnp.asarray(2.0)
+    got = jax.jit(la.vmap_padded(f, 8))(x, s)
+    want = jax.jit(jax.vmap(f, in_axes=(0, None)))(x, s)
+    for g, w in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+        assert g.shape == w.shape
+        np.testing.assert_array_equal(g, w)
+    sizes = {v.aval.shape[0] for e in jax.make_jaxpr(la.vmap_padded(f, 8))(x, s).eqns
+             for v in e.outvars if v.aval.ndim}
+    assert 520 in sizes
