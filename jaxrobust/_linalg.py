@@ -253,12 +253,12 @@ def small_call(f, *, reverse: bool = False):
     program, a fixed cost per kernel that dominates at small batches). A call tagged
     ``xla_cpu_small_call`` (and kept from being inlined) becomes one function, emitted
     by XLA's own loop-hoisting emitter, with the same arithmetic in the same order. Used on
-    six regions of the closed loop (the law's two halves, the plant, the stage-1 checks, the
-    step's metrics, the trace-point health), each compiled separately, so no single function
-    gets large: the Monte Carlo program compiles as fast as with one kernel per loop and runs
-    1.15-5x faster per sample-step, most at small batches (``benchmarks/RESULTS.md``,
-    session 20). Off other backends, and for a region holding a primitive the one-kernel
-    emitter lacks, this is just ``f()``.
+    seven regions of the closed loop (the law's two halves, the plant's two halves, the
+    stage-1 checks, the step's metrics, the trace-point health), each compiled separately,
+    so no single function gets large: the Monte Carlo program compiles as fast as with one
+    kernel per loop and runs 1.15-5x faster per sample-step, most at small batches
+    (``benchmarks/RESULTS.md``, session 20). Off other backends, and for a region holding a
+    primitive the one-kernel emitter lacks, this is just ``f()``.
 
     The tag sits on the call alone: it is the attributes of the op that computes the
     region's outputs (:func:`jax.experimental.xla_metadata.set_xla_metadata` of values),

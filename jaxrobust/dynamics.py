@@ -327,10 +327,20 @@ def forward_dynamics(robot: Robot, q, qd, tau):
 
 def forward_dynamics_terms(dp: DynParams, ch, inert, qd, tau):
     """``M^{-1} (tau - C qd - G)`` as ``n`` scalars (friction not included), by an
+    unrolled Cholesky solve: :func:`bias_terms`, then :func:`mass_solve`."""
+    h = bias_terms(dp, ch, inert, qd)
+    return mass_solve(dp, ch, inert, [tau[i] - h[i] for i in range(len(h))])
+
+
+def bias_terms(dp: DynParams, ch, inert, qd):
+    """``C(q, qd) qd + G(q)`` as ``n`` scalars: one Newton-Euler pass at ``qdd = 0``."""
+    return newton_euler(ch, inert, qd, qd, [jnp.zeros_like(x) for x in qd], dp.gravity)
+
+
+def mass_solve(dp: DynParams, ch, inert, rhs):
+    """``M(q)^{-1} rhs`` as ``n`` scalars: the composite-rigid-body mass matrix and an
     unrolled Cholesky solve."""
-    h = newton_euler(ch, inert, qd, qd, [jnp.zeros_like(x) for x in qd], dp.gravity)
-    M = composite_mass_matrix(dp, ch, inert)
-    return la.cho_solve_list(la.cholesky(M), [tau[i] - h[i] for i in range(len(h))])
+    return la.cho_solve_list(la.cholesky(composite_mass_matrix(dp, ch, inert)), list(rhs))
 
 
 def coriolis_matrix(robot: Robot, q, qd):

@@ -303,7 +303,8 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
     prepared before the loops is a loop operand of its own, one compiled kernel each
     (~150 of the Monte Carlo program's kernels, ``benchmarks/RESULTS.md``, session 15).
     The law's two halves (its kinematics and ``qdd_r``: :func:`~jaxrobust.controller.motion`;
-    the model's dynamics and ``tau``: :func:`~jaxrobust.controller.effort`), the plant, the
+    the model's dynamics and ``tau``: :func:`~jaxrobust.controller.effort`), the plant's two
+    halves (its right-hand side ``tau - xi_d - F - C qd - G``; ``M^{-1}`` of it), the
     stage-1 checks, the step's metrics and the trace-point health are each one XLA:CPU small
     call (:func:`jaxrobust._linalg.small_call`): one compiled function each, instead of one
     dispatched kernel per fused loop (session 20), in forward, ``jvp`` and reverse mode alike
@@ -353,26 +354,34 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
 
     def plant_at(t, q, qd, tau, c):
         """``qdd`` of the true plant under ``tau`` (n scalars) and the disturbance, with
-        what the (29) check reuses: its frames, inertials, friction and ``xi_d(t)``; one
-        small call (:func:`jaxrobust._linalg.small_call`), as the law is."""
-        # Under cfg.checkpoint (reverse mode) its backward pass recomputes it inside the call
-        # that transposes it: the stage's rematerialisation reads nothing else of it, so a
-        # call of its residuals alone would compile as one kernel per fused loop (the law's
-        # is read: its torque feeds the plant). Measured: the reverse-mode tuning gradient
-        # 0.76-0.87 s -> 0.40-0.42 s (benchmarks/RESULTS.md, session 22).
-        return la.small_call(lambda: _plant_at(t, q, qd, tau, c), reverse=cfg.checkpoint)
+        what the (29) check reuses: its frames, inertials, friction and ``xi_d(t)``. Two
+        small calls (:func:`jaxrobust._linalg.small_call`), as the law is: the right-hand
+        side ``tau - xi_d - F - C qd - G``, then ``M^{-1}`` of it."""
+        # Under cfg.checkpoint (reverse mode) the backward pass of each recomputes it inside
+        # the call that transposes it: the stage's rematerialisation reads nothing else of
+        # them, so a call of their residuals alone would compile as one kernel per fused loop
+        # (the law's are read: its torque feeds the plant). Measured: the reverse-mode tuning
+        # gradient 0.76-0.87 s -> 0.40-0.42 s (benchmarks/RESULTS.md, session 22). Two calls,
+        # not one: the whole plant's backward call was the reverse-mode program's longest
+        # function for LLVM (16.1 s of 51.2 s; now 4.9 of 35.2 s, the build 83-93 s -> 66-74 s,
+        # session 23).
+        ch = c.chain if (shared and c is not None) else None
+        rhs, parts = la.small_call(lambda: _plant_rhs(t, q, qd, tau, ch), reverse=cfg.checkpoint)
+        qdd = la.small_call(lambda: dynamics.mass_solve(pdyn, parts[0], parts[1], rhs),
+                            reverse=cfg.checkpoint)
+        return qdd, parts
 
-    def _plant_at(t, q, qd, tau, c):
-        ch = c.chain if (shared and c is not None) else kinematics.chain(plant, q)
+    def _plant_rhs(t, q, qd, tau, ch):
+        ch = kinematics.chain(plant, q) if ch is None else ch
         inert = dynamics.inertials(pdyn, ch)
         F = dynamics.friction_terms(pdyn, qd)
         xi = xi_at(t)
         if cfg.saturate:
             tau_max = limits()[0]
             tau = [jnp.clip(x, -u, u) for x, u in zip(tau, tau_max, strict=True)]
-        rhs = [a - b - c_ for a, b, c_ in zip(tau, xi, F, strict=True)]
-        qdd = dynamics.forward_dynamics_terms(pdyn, ch, inert, qd, rhs)
-        return qdd, (ch, inert, F, xi)
+        h = dynamics.bias_terms(pdyn, ch, inert, qd)
+        rhs = [a - b - c_ - d for a, b, c_, d in zip(tau, xi, F, h, strict=True)]
+        return rhs, (ch, inert, F, xi)
 
     def stage1(c: ctl.Law, qd, plant_parts, meas_qd, first_step) -> _Stage1:
         ch, inert, F, xi = plant_parts

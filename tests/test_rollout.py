@@ -410,7 +410,7 @@ def test_reverse_mode_compiles_at_the_commands_flags():
                         and 'inlineable="false"' in l for l in prog.as_text().splitlines())
             # The per-step regions; the trace-point health too, except in the plain
             # gradient (its outputs feed nothing the cost depends on there).
-            assert calls >= (6 if checkpoint else 5), (checkpoint, calls)
+            assert calls >= (7 if checkpoint else 6), (checkpoint, calls)
             g = float(prog(1.0))
             assert g == g and g != 0.0, g
     """)
