@@ -365,8 +365,7 @@ def plant_terms(robot: Robot, q, qd):
     ch, dp, inert = _setup(robot, q)
     M = la.materialize(composite_mass_matrix(dp, ch, inert))
     qd = la.entries(qd)
-    h = newton_euler(ch, inert, qd, qd, [jnp.zeros_like(x) for x in qd], dp.gravity)
-    return jnp.stack([jnp.stack(row) for row in M]), _vector(h)
+    return jnp.stack([jnp.stack(row) for row in M]), _vector(bias_terms(dp, ch, inert, qd))
 
 
 def kinetic_energy(robot: Robot, q, qd):
