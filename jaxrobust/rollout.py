@@ -97,7 +97,8 @@ class RolloutConfig:
     rollout; ``checkpoint``: wrap each RK4 step and each of its stages in
     ``jax.checkpoint``, so reverse-mode gradients store one state per step and
     recompute the step's internals (memory bounded for long horizons; for reverse mode
-    only: the plant's region is then a ``custom_vjp``, which has no forward mode);
+    only: each of the plant's two regions is then a ``custom_vjp``, which has no forward
+    mode);
     ``no_gradient``:
     names from :data:`NO_GRADIENT` whose metrics keep their values but pass no derivative
     (``"assumption"``: the (29) check, ``"health"``: ``sigma_min(J)`` and the
