@@ -303,7 +303,7 @@ def small_call(f, *, reverse: bool = False):
     def region(*operands):
         rest = iter(operands)
         values = [_from_entries(c) if i in inside else next(rest) for i, c in enumerate(consts)]
-        return jax.core.eval_jaxpr(jaxpr, values)
+        return _replay(jaxpr, values)
 
     operands = [c for i, c in enumerate(consts) if i not in inside]
     if not any(isinstance(c, jax.core.Tracer) for c in operands):
@@ -318,6 +318,23 @@ def small_call(f, *, reverse: bool = False):
             operands = [_cotangent_tagged(c) if _differentiable(c) else c for c in operands]
         out = _tagged_call(region, operands, is_computed)
     return jax.tree.unflatten(jax.tree.structure(shapes), out)
+
+
+def _replay(jaxpr, values):
+    """``jax.core.eval_jaxpr(jaxpr, values)`` (``values`` bound to its constvars), copying
+    its equations into the jaxpr being traced rather than binding each primitive again
+    (tracing time: every region is traced once by ``make_jaxpr``, then held by its call);
+    the plain evaluation under any other trace."""
+    from jax._src import core, source_info_util
+    from jax._src.interpreters import partial_eval as pe
+
+    trace = core.trace_ctx.trace
+    if not isinstance(trace, pe.DynamicJaxprTrace):
+        return jax.core.eval_jaxpr(jaxpr, values)
+    src = source_info_util.current()
+    tracers = [trace.to_jaxpr_tracer(v, src) for v in values]
+    return pe.inline_jaxpr_into_trace(trace, src, pe.convert_constvars_jaxpr(jaxpr), (),
+                                      *tracers)
 
 
 def _tagged_call(region, operands, is_computed):
