@@ -302,25 +302,54 @@ def joined(mo: Motion, ef: Effort) -> Law:
                mo.cols, mo.factor, mo.chain, ef.inert)
 
 
+class TaskTerms(NamedTuple):
+    """What :func:`motion` solves for ``qd_r`` and ``qdd_r`` (scalar level): the model's
+    frames, the errors, the task Jacobian's columns, the stacked task velocity ``v`` and
+    ``g`` of (44), and the derivatives of the last three along the motion."""
+
+    chain: kinematics.Chain
+    e_p: tuple
+    e_phi: tuple
+    cols: list
+    v: list
+    g: list
+    dcols: list
+    dv: list
+    dg: list
+
+
+def task_terms(model: Robot, prep: Prepared, gains: Gains, cfg: ControllerConfig, traj, t, q,
+               qd, phi_d, e_ref, obstacles=None) -> TaskTerms:
+    """The kinematics of :func:`motion`: ``J, v, g`` at ``(q, phi_d, t)`` and their
+    derivatives ``Jd, vd, gd`` along ``(qd, dphi_d/dt, 1)``, by one ``jax.jvp``."""
+    dphi_d = quat.derivative_entries(phi_d, traj.angular_velocity(t))
+    (cols, v, g), (dcols, dv, dg), (ch, e_p, e_phi) = jax.jvp(
+        lambda q_, phi_, t_: _kinematic_terms(model, prep, gains, cfg, traj, q_, phi_, t_,
+                                              e_ref, obstacles),
+        (list(q), list(phi_d), t), (list(qd), list(dphi_d), jnp.ones_like(t)), has_aux=True)
+    return TaskTerms(ch, e_p, e_phi, cols, v, g, dcols, dv, dg)
+
+
 def motion(model: Robot, prep: Prepared, gains: Gains, cfg: ControllerConfig, traj, t, q, qd,
            phi_d, e_ref, obstacles=None) -> Motion:
-    """The kinematic half of :func:`law`.
+    """The kinematic half of :func:`law`: :func:`solved` of :func:`task_terms`."""
+    return solved(cfg, task_terms(model, prep, gains, cfg, traj, t, q, qd, phi_d, e_ref,
+                                  obstacles))
+
+
+def solved(cfg: ControllerConfig, k: TaskTerms) -> Motion:
+    """``qd_r`` and ``qdd_r`` of the task terms ``k`` (:func:`task_terms`).
 
     ``qd_r = g + J^T y`` with ``(J J^T + lambda^2 I) y = v - J g`` (that is, ``J^+ v + (I -
     J^+ J) g``, one solve), and its exact time derivative along the motion from the
-    derivative of that system: with ``Jd, vd, gd`` the derivatives of ``J, v, g`` along
-    ``(qd, dphi_d/dt, 1)`` (one ``jax.jvp`` of the kinematics),
+    derivative of that system: with ``Jd, vd, gd`` the derivatives of ``J, v, g``,
 
         (J J^T + lambda^2 I) yd = vd - J gd - Jd qd_r - J (Jd^T y),
         qdd_r = gd + Jd^T y + J^T yd,
 
     so the factorisation is done once and differentiated by hand.
     """
-    dphi_d = quat.derivative_entries(phi_d, traj.angular_velocity(t))
-    (cols, v, g), (dcols, dv, dg), (ch, e_p, e_phi) = jax.jvp(
-        lambda q_, phi_, t_: _kinematic_terms(model, prep, gains, cfg, traj, q_, phi_, t_,
-                                              e_ref, obstacles),
-        (list(q), list(phi_d), t), (list(qd), list(dphi_d), jnp.ones_like(t)), has_aux=True)
+    cols, v, g, dcols, dv, dg = k.cols, k.v, k.g, k.dcols, k.dv, k.dg
     factor, y, qd_r = _reference_velocity(cfg, cols, v, g)
     y, qd_r = la.materialize((y, qd_r))  # read by every term of qdd_r and of the law
     Jd_y = la.materialize(la.transpose_times_columns(dcols, y))
@@ -330,7 +359,7 @@ def motion(model: Robot, prep: Prepared, gains: Gains, cfg: ControllerConfig, tr
     yd = la.materialize(la.cho_solve_list(factor, rhs))
     JTyd = la.transpose_times_columns(cols, yd)
     qdd_r = la.materialize([a + b + c for a, b, c in zip(dg, Jd_y, JTyd, strict=True)])
-    return Motion(ch, e_p, e_phi, qd_r, qdd_r, g, cols, factor)
+    return Motion(k.chain, k.e_p, k.e_phi, qd_r, qdd_r, g, cols, factor)
 
 
 def effort(prep: Prepared, gains: Gains, cfg: ControllerConfig, mo: Motion, qd) -> Effort:

@@ -348,8 +348,9 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
         # Two calls, not one: XLA compiles the small calls on its worker threads, and the
         # whole law was the longest of them (the Monte Carlo program's LLVM work 17.1 -> 14.8
         # CPU s, its longest function 8.0 -> 4.1 s; benchmarks/RESULTS.md, session 23).
-        mo = la.small_call(lambda: ctl.motion(model, ctl.prepare(model), gains, ctrl, traj, t,
-                                              q, qd, phi_d, e_ref, obstacles))
+        k = la.small_call(lambda: ctl.task_terms(model, ctl.prepare(model), gains, ctrl, traj,
+                                                 t, q, qd, phi_d, e_ref, obstacles))
+        mo = la.small_call(lambda: ctl.solved(ctrl, k))
         return ctl.joined(mo, la.small_call(lambda: ctl.effort(ctl.prepare(model), gains, ctrl,
                                                                mo, qd)))
 
