@@ -244,7 +244,7 @@ def _register_cotangent_tag():
 _register_cotangent_tag()
 
 
-def small_call(f, *, reverse: bool = False):
+def small_call(f, *, reverse: bool = False, name: str = "region"):
     """``f()`` (no arguments: it closes over its inputs), compiled by XLA:CPU as *one*
     kernel, a "small call".
 
@@ -290,6 +290,9 @@ def small_call(f, *, reverse: bool = False):
     optimisation level 0 compiled them). So the region builds each of them from its
     entries inside the call, where XLA folds them as it did before (session 21). A
     region with no traced operand is a constant: ``f()`` itself.
+
+    ``name`` names the call's ``jit`` and so its compiled function (``jit_<name>`` in XLA's
+    logs and dumps; the backward pass's is ``<name>_transpose``).
     """
     if jax.default_backend() != "cpu":
         return f()
@@ -304,6 +307,8 @@ def small_call(f, *, reverse: bool = False):
         rest = iter(operands)
         values = [_from_entries(c) if i in inside else next(rest) for i, c in enumerate(consts)]
         return _replay(jaxpr, values)
+
+    region.__name__ = region.__qualname__ = name
 
     operands = [c for i, c in enumerate(consts) if i not in inside]
     if not any(isinstance(c, jax.core.Tracer) for c in operands):
@@ -380,7 +385,7 @@ def _reverse_call(region, operands, is_computed, inexact):
             return vjp([jnp.zeros(c.shape, c.dtype) if z else c
                         for c, z, k in zip(cts, zero, inexact, strict=True) if k])
 
-        it = iter(small_call(transposed))
+        it = iter(small_call(transposed, name=f"{region.__name__}_transpose"))
         return tuple(next(it) if k else None for k in diff)
 
     call.defvjp(fwd, bwd, symbolic_zeros=True)

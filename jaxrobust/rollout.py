@@ -349,10 +349,11 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
         # whole law was the longest of them (the Monte Carlo program's LLVM work 17.1 -> 14.8
         # CPU s, its longest function 8.0 -> 4.1 s; benchmarks/RESULTS.md, session 23).
         k = la.small_call(lambda: ctl.task_terms(model, ctl.prepare(model), gains, ctrl, traj,
-                                                 t, q, qd, phi_d, e_ref, obstacles))
-        mo = la.small_call(lambda: ctl.solved(ctrl, k))
+                                                 t, q, qd, phi_d, e_ref, obstacles),
+                          name="task_terms")
+        mo = la.small_call(lambda: ctl.solved(ctrl, k), name="solved")
         return ctl.joined(mo, la.small_call(lambda: ctl.effort(ctl.prepare(model), gains, ctrl,
-                                                               mo, qd)))
+                                                               mo, qd), name="effort"))
 
     def plant_at(t, q, qd, tau, c):
         """``qdd`` of the true plant under ``tau`` (n scalars) and the disturbance, with
@@ -368,9 +369,10 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
         # function for LLVM (16.1 s of 51.2 s; now 4.9 of 35.2 s, the build 83-93 s -> 66-74 s,
         # session 23).
         ch = c.chain if (shared and c is not None) else None
-        rhs, parts = la.small_call(lambda: _plant_rhs(t, q, qd, tau, ch), reverse=cfg.checkpoint)
+        rhs, parts = la.small_call(lambda: _plant_rhs(t, q, qd, tau, ch), reverse=cfg.checkpoint,
+                                   name="plant_rhs")
         qdd = la.small_call(lambda: dynamics.mass_solve(pdyn, parts[0], parts[1], rhs),
-                            reverse=cfg.checkpoint)
+                            reverse=cfg.checkpoint, name="mass_solve")
         return qdd, parts
 
     def _plant_rhs(t, q, qd, tau, ch):
@@ -437,7 +439,7 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
                     mqd = qd_i if meas_qd is None else [a + b for a, b in
                                                         zip(qd_i, meas_qd, strict=True)]
                     return list(c.tau), qdd, la.small_call(
-                        lambda: stage1(c, qd_i, parts, mqd, first_step))
+                        lambda: stage1(c, qd_i, parts, mqd, first_step), name="stage1")
 
                 def later_stage(_):
                     qdd, _ = plant_at(t_i, q_i, qd_i, tau_held, None)
@@ -451,7 +453,8 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
                                                     zip(qd_i, meas_qd, strict=True)]
                 s1 = jax.lax.cond(
                     i == 0,
-                    lambda _: la.small_call(lambda: stage1(c, qd_i, parts, mqd, first_step)),
+                    lambda _: la.small_call(lambda: stage1(c, qd_i, parts, mqd, first_step),
+                                            name="stage1"),
                     lambda _: s1, None)
             dphi = list(quat.derivative_entries(phi_i, traj.angular_velocity(t_i)))
             k_i = (list(qd_i), list(qdd), dphi)
@@ -492,7 +495,7 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
             meas = None
         x = (state.q, state.qd, state.phi_d)
         x_new, c1 = rk4(t, x, state.e_ref, meas, s1_zero, None if noise is not None else k == 0)
-        return la.small_call(lambda: _judge(state, k, t, x, x_new, c1)), None
+        return la.small_call(lambda: _judge(state, k, t, x, x_new, c1), name="judge"), None
 
     def _judge(state: State, k, t, x, x_new, c1) -> State:
         """The step's metrics, status and trace row, from its stage-1 law ``c1`` and the
@@ -617,7 +620,7 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
         row = state.row
         # Kinematic health at trace points only (an eigen-decomposition per step is costly).
         with la.runtime_unit(la.unit_of(j.astype(dtype))):
-            sig, manip = la.small_call(lambda: health(state.q))
+            sig, manip = la.small_call(lambda: health(state.q), name="health")
         running = (state.status & cfg.stop_mask) == 0
         sing = jnp.where(running & (sig < cfg.sigma_min), SINGULAR, 0).astype(jnp.int32)
         new_status = state.status | sing
