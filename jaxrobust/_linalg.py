@@ -19,7 +19,9 @@ once rather than once per use.
 
 from __future__ import annotations
 
+import collections
 import contextlib
+import re
 import threading
 
 import jax
@@ -207,6 +209,18 @@ def _from_entries(c):
 _SMALL_CALL = (("inlineable", "false"), ("xla_cpu_small_call", "true"))  # the call's tag
 
 
+def small_call_names(hlo: str) -> collections.Counter:
+    """How many small calls of each region name (``small_call(name=)``) a compiled
+    program's HLO text holds (``compiled.as_text()``): the calls XLA kept tagged and
+    uninlined, so each is one compiled function."""
+    names = collections.Counter()
+    for line in hlo.splitlines():
+        if " call(" in line and all(f'{k}="{v}"' in line for k, v in _SMALL_CALL):
+            m = re.search(r"to_apply=%([A-Za-z_]\w*?)(?:\.\d+)?[,\s]", line)
+            names[m.group(1) if m else "?"] += 1
+    return names
+
+
 def _differentiable(x) -> bool:
     return isinstance(x, jax.core.Tracer) and jnp.issubdtype(x.dtype, jnp.inexact)
 
@@ -253,7 +267,7 @@ def small_call(f, *, reverse: bool = False, name: str = "region"):
     program, a fixed cost per kernel that dominates at small batches). A call tagged
     ``xla_cpu_small_call`` (and kept from being inlined) becomes one function, emitted
     by XLA's own loop-hoisting emitter, with the same arithmetic in the same order. Used on
-    seven regions of the closed loop (the law's two halves, the plant's two halves, the
+    eight regions of the closed loop (the law's three parts, the plant's two halves, the
     stage-1 checks, the step's metrics, the trace-point health), each compiled separately,
     so no single function gets large: the Monte Carlo program compiles as fast as with one
     kernel per loop and runs 1.15-5x faster per sample-step, most at small batches

@@ -303,13 +303,14 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
     there XLA reads each scalar inside the fused loops that use it, where a scalar
     prepared before the loops is a loop operand of its own, one compiled kernel each
     (~150 of the Monte Carlo program's kernels, ``benchmarks/RESULTS.md``, session 15).
-    The law's two halves (its kinematics and ``qdd_r``: :func:`~jaxrobust.controller.motion`;
-    the model's dynamics and ``tau``: :func:`~jaxrobust.controller.effort`), the plant's two
-    halves (its right-hand side ``tau - xi_d - F - C qd - G``; ``M^{-1}`` of it), the
-    stage-1 checks, the step's metrics and the trace-point health are each one XLA:CPU small
-    call (:func:`jaxrobust._linalg.small_call`): one compiled function each, instead of one
-    dispatched kernel per fused loop (session 20), in forward, ``jvp`` and reverse mode alike
-    (session 21).
+    The law's three parts (its kinematics: :func:`~jaxrobust.controller.task_terms`; ``qd_r``
+    and ``qdd_r`` solved from them: :func:`~jaxrobust.controller.solved`; the model's dynamics
+    and ``tau``: :func:`~jaxrobust.controller.effort`), the plant's two halves (its
+    right-hand side ``tau - xi_d - F - C qd - G``; ``M^{-1}`` of it), the stage-1 checks, the
+    step's metrics and the trace-point health are each one XLA:CPU small call
+    (:func:`jaxrobust._linalg.small_call`, named after the region): one compiled function
+    each, instead of one dispatched kernel per fused loop (session 20), in forward, ``jvp``
+    and reverse mode alike (session 21).
     """
     dtype = init.q.dtype
     dt = jnp.asarray(cfg.dt, dtype)
@@ -345,9 +346,12 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
         if meas is not None:
             q = [a + b for a, b in zip(q, meas[0], strict=True)]
             qd = [a + b for a, b in zip(qd, meas[1], strict=True)]
-        # Two calls, not one: XLA compiles the small calls on its worker threads, and the
+        # Three calls, not one: XLA compiles the small calls on its worker threads, and the
         # whole law was the longest of them (the Monte Carlo program's LLVM work 17.1 -> 14.8
-        # CPU s, its longest function 8.0 -> 4.1 s; benchmarks/RESULTS.md, session 23).
+        # CPU s, its longest function 8.0 -> 4.1 s; benchmarks/RESULTS.md, session 23), then
+        # its kinematic half (in the tuner's forward-mode gradient program 14.9 s of LLVM's
+        # 34.0 s; as task_terms and solved 6.1 s of 29.1 s, the build 41-45 s -> 35 s,
+        # session 24).
         k = la.small_call(lambda: ctl.task_terms(model, ctl.prepare(model), gains, ctrl, traj,
                                                  t, q, qd, phi_d, e_ref, obstacles),
                           name="task_terms")

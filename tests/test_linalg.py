@@ -86,7 +86,8 @@ def test_small_call_tags_a_region_once_and_leaves_out_what_its_emitter_lacks():
     is tagged (jnp's own jits inline as usual); reverse mode's transpose is one tagged call
     too, except for a region holding a gather (its transpose is a scatter); the concrete
     arrays it closes over are built inside it; a region holding a scatter is left
-    untagged. ``sqrt`` must not read as ``qr``, nor ``select_n`` as anything."""
+    untagged; ``name`` names the compiled call. ``sqrt`` must not read as ``qr``, nor
+    ``select_n`` as anything."""
     x = jnp.asarray([0.3, 1.7, 2.9])
     traces = []
 
@@ -153,6 +154,12 @@ def test_small_call_tags_a_region_once_and_leaves_out_what_its_emitter_lacks():
     scattered = jax.jit(lambda v: la.small_call(lambda: v.at[1].set(5.0)))
     assert "xla_cpu_small_call" not in scattered.lower(x).as_text()
     np.testing.assert_array_equal(np.asarray(scattered(x)), [0.3, 5.0, 2.9])
+    # name=: the compiled call is the region's name, its backward call "<name>_transpose".
+    named = jax.jit(lambda v: la.small_call(lambda: jnp.sin(v) * v, name="kin") + 1.0)
+    assert la.small_call_names(named.lower(x).compile().as_text()) == {"kin": 1}
+    named_back = jax.jit(jax.grad(lambda v: jnp.sum(la.small_call(lambda: jnp.sin(v) * v,
+                                                                  reverse=True, name="kin"))))
+    assert la.small_call_names(named_back.lower(x).compile().as_text()) == {"kin_transpose": 1}
 
 
 def test_padded_batch_avoids_power_of_two_cache_lines_and_vmap_padded_drops_the_copies():

@@ -106,12 +106,14 @@ def test_run_resume_and_two_devices_draw_the_same_samples(scn, spec, tmp_path):
         montecarlo.run(scn, spec, 6, 11, {str(out2)!r}, chunk=8, progress=False)
         texts = [p.rollouts.as_text() for p in montecarlo._COMPILED.values()
                  if isinstance(p, montecarlo.Programs)]
-        # The law's two halves, the plant's two halves, the stage-1 checks, the step's metrics
-        # and the trace-point health: each one small call (a region that fell back would run,
-        # slower).
-        calls = [sum(" call(" in l and 'xla_cpu_small_call="true"' in l
-                     and 'inlineable="false"' in l for l in t.splitlines()) for t in texts]
-        assert texts and all(c >= 7 for c in calls), calls
+        # The law's three parts, the plant's two halves, the stage-1 checks, the step's
+        # metrics and the trace-point health: each one small call (a region that fell back
+        # would run, slower).
+        from jaxrobust import _linalg as la
+        regions = {"task_terms", "solved", "effort", "plant_rhs", "mass_solve", "stage1",
+                   "judge", "health"}
+        names = [la.small_call_names(t) for t in texts]
+        assert texts and all(regions <= set(n) for n in names), names
     """)
     env = dict(os.environ, XLA_FLAGS=os.environ.get("XLA_FLAGS", "")
                + " --xla_force_host_platform_device_count=2"

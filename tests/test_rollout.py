@@ -396,7 +396,8 @@ def test_reverse_mode_compiles_at_the_commands_flags():
         import dataclasses
         import jax
         jax.config.update("jax_enable_x64", True)
-        from jaxrobust import rollout, scenario
+        from jaxrobust import _linalg as la, rollout, scenario
+        step = {"task_terms", "solved", "effort", "plant_rhs", "mass_solve", "stage1", "judge"}
         scn = scenario.load(overrides={"simulation": {"duration": 0.04, "dt": 1e-3}})
         for checkpoint in (True, False):
             cfg = dataclasses.replace(scn.rollout, checkpoint=checkpoint, traces="none")
@@ -406,11 +407,13 @@ def test_reverse_mode_compiles_at_the_commands_flags():
                                        scn.disturbance, scn.init, cfg,
                                        scn.controller).metrics.tracking_cost
             prog = jax.jit(jax.grad(cost)).lower(1.0).compile()
-            calls = sum(" call(" in l and 'xla_cpu_small_call="true"' in l
-                        and 'inlineable="false"' in l for l in prog.as_text().splitlines())
-            # The per-step regions; the trace-point health too, except in the plain
-            # gradient (its outputs feed nothing the cost depends on there).
-            assert calls >= (7 if checkpoint else 6), (checkpoint, calls)
+            names = set(la.small_call_names(prog.as_text()))
+            # The per-step regions, with the plant's backward calls under checkpoint; the
+            # trace-point health too, except in the plain gradient (its outputs feed
+            # nothing the cost depends on there).
+            want = step | ({"health", "plant_rhs_transpose", "mass_solve_transpose"}
+                           if checkpoint else set())
+            assert want <= names, (checkpoint, sorted(names))
             g = float(prog(1.0))
             assert g == g and g != 0.0, g
     """)
