@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import functools
 import re
 import threading
 
@@ -212,12 +213,14 @@ _SMALL_CALL = (("inlineable", "false"), ("xla_cpu_small_call", "true"))  # the c
 def small_call_names(hlo: str) -> collections.Counter:
     """How many small calls of each region name (``small_call(name=)``) a compiled
     program's HLO text holds (``compiled.as_text()``): the calls XLA kept tagged and
-    uninlined, so each is one compiled function."""
+    uninlined, so each is one compiled function. XLA's suffixes for copies and partitioned
+    versions of a computation (``judge_22``, ``task_terms.5``, ``stage1.21_5.10_spmd``) are
+    dropped, so a region's name must not end in ``_`` and digits."""
     names = collections.Counter()
     for line in hlo.splitlines():
         if " call(" in line and all(f'{k}="{v}"' in line for k, v in _SMALL_CALL):
-            m = re.search(r"to_apply=%([A-Za-z_]\w*?)(?:\.\d+)?[,\s]", line)
-            names[m.group(1) if m else "?"] += 1
+            m = re.search(r"to_apply=%(\w+)", line)
+            names[re.sub(r"(_\d+|_spmd)+$", "", m.group(1)) if m else "?"] += 1
     return names
 
 
@@ -342,8 +345,12 @@ def small_call(f, *, reverse: bool = False, name: str = "region"):
 def _replay(jaxpr, values):
     """``jax.core.eval_jaxpr(jaxpr, values)`` (``values`` bound to its constvars), copying
     its equations into the jaxpr being traced rather than binding each primitive again
-    (tracing time: every region is traced once by ``make_jaxpr``, then held by its call);
-    the plain evaluation under any other trace."""
+    (tracing time: every region is traced once by ``make_jaxpr``, then held by its call;
+    JAX's own inlining of a ``jit``, ``pe.inline_jaxpr_into_trace``); the plain evaluation
+    under any other trace, or where this JAX lacks that function."""
+    inline = _inliner()
+    if inline is None:
+        return jax.core.eval_jaxpr(jaxpr, values)
     from jax._src import core, source_info_util
     from jax._src.interpreters import partial_eval as pe
 
@@ -352,8 +359,25 @@ def _replay(jaxpr, values):
         return jax.core.eval_jaxpr(jaxpr, values)
     src = source_info_util.current()
     tracers = [trace.to_jaxpr_tracer(v, src) for v in values]
-    return pe.inline_jaxpr_into_trace(trace, src, pe.convert_constvars_jaxpr(jaxpr), (),
-                                      *tracers)
+    return inline(trace, src, pe.convert_constvars_jaxpr(jaxpr), (), *tracers)
+
+
+@functools.cache
+def _inliner():
+    """JAX's ``inline_jaxpr_into_trace(trace, source_info, jaxpr, consts, *args)`` (jax
+    0.10), or None where it or the trace context it needs is not there."""
+    import inspect
+
+    try:
+        from jax._src import core
+        from jax._src.interpreters import partial_eval as pe
+        f = pe.inline_jaxpr_into_trace
+        params = list(inspect.signature(f).parameters)
+        ok = (params[:4] == ["trace", "src", "jaxpr", "consts"] and hasattr(core, "trace_ctx")
+              and hasattr(pe, "convert_constvars_jaxpr"))
+    except (ImportError, AttributeError, TypeError, ValueError):
+        return None
+    return f if ok else None
 
 
 def _tagged_call(region, operands, is_computed):

@@ -99,6 +99,8 @@ def test_small_call_tags_a_region_once_and_leaves_out_what_its_emitter_lacks():
 
     lowered = jax.jit(jax.vmap(region)).lower(x)
     assert len(traces) == 1
+    # Its call copies the traced equations, not binding them again (this JAX has the inliner).
+    assert la._inliner() is not None
     text = lowered.as_text()
     tagged = [line for line in text.splitlines() if 'xla_cpu_small_call = "true"' in line]
     assert len(tagged) == 1 and "call @" in tagged[0] and 'inlineable = "false"' in tagged[0]

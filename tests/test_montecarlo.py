@@ -110,8 +110,8 @@ def test_run_resume_and_two_devices_draw_the_same_samples(scn, spec, tmp_path):
         # metrics and the trace-point health: each one small call (a region that fell back
         # would run, slower).
         from jaxrobust import _linalg as la
-        regions = {"task_terms", "solved", "effort", "plant_rhs", "mass_solve", "stage1",
-                   "judge", "health"}
+        regions = set(["task_terms", "solved", "effort", "plant_rhs", "mass_solve", "stage1",
+                       "judge", "health"])
         names = [la.small_call_names(t) for t in texts]
         assert texts and all(regions <= set(n) for n in names), names
     """)

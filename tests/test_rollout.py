@@ -408,10 +408,9 @@ def test_reverse_mode_compiles_at_the_commands_flags():
                                        scn.controller).metrics.tracking_cost
             prog = jax.jit(jax.grad(cost)).lower(1.0).compile()
             names = set(la.small_call_names(prog.as_text()))
-            # The per-step regions, with the plant's backward calls under checkpoint; the
-            # trace-point health too, except in the plain gradient (its outputs feed
-            # nothing the cost depends on there).
-            want = step | ({"health", "plant_rhs_transpose", "mass_solve_transpose"}
+            # The per-step regions, with the plant's backward calls under checkpoint (not
+            # the trace-point health: its outputs feed nothing the cost depends on).
+            want = step | ({"plant_rhs_transpose", "mass_solve_transpose"}
                            if checkpoint else set())
             assert want <= names, (checkpoint, sorted(names))
             g = float(prog(1.0))
