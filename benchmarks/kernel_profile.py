@@ -36,10 +36,11 @@ sys.path.insert(0, str(HERE))
 from pieces import computations  # noqa: E402
 
 SCOPED = {  # module -> functions wrapped in a named scope of their own name
-    "controller": ("law", "_kinematic_terms", "_reference_velocity", "_torque",
-                   "subtask_error", "task_error_terms"),
-    "dynamics": ("reference_torque_terms", "forward_dynamics_terms", "inertials",
-                 "composite_mass_matrix", "friction_terms", "gravity_terms"),
+    "controller": ("law", "task_terms", "solved", "effort", "_kinematic_terms",
+                   "_reference_velocity", "_torque", "subtask_error", "task_error_terms"),
+    "dynamics": ("reference_torque_terms", "forward_dynamics_terms", "bias_terms",
+                 "mass_solve", "inertials", "composite_mass_matrix", "friction_terms",
+                 "gravity_terms"),
     "kinematics": ("chain", "jacobian_columns"),
     "quaternion": ("from_matrix_entries", "to_matrix_entries", "derivative_entries"),
     "_linalg": ("cholesky", "cho_solve_list", "eigvalsh_sym", "gram_lower", "sincos"),

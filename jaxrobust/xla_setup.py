@@ -34,7 +34,7 @@ def cores() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-# LLVM options for XLA:CPU's "small calls" (:func:`jaxrobust._linalg.small_call`: seven
+# LLVM options for XLA:CPU's "small calls" (:func:`jaxrobust._linalg.small_call`: eight
 # regions of the closed loop, each compiled as one function instead of one dispatched
 # kernel per fused loop), entries of ``--xla_backend_extra_options`` (XLA hands the entries
 # that do not start with "xla_" to LLVM's command line). Such a function holds hundreds of
