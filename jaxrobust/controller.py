@@ -213,9 +213,10 @@ def prepare(model: Robot) -> Prepared:
 
 def _kinematic_terms(model: Robot, prep: Prepared, gains: Gains, cfg: ControllerConfig, traj,
                      q, phi_d, t, e_ref, obstacles):
-    """``((J columns, v, g), (chain, e_p, e_phi))`` at ``(q, phi_d, t)``: what ``qd_r`` is
+    """``((J columns, v, g), (chain, e_p, e_phi, E))`` at ``(q, phi_d, t)``: what ``qd_r`` is
     built from, ``v = [pd_d + K_p e_p; omega_d - K_o e_eps]`` (the stacked task velocity
-    of (23) with ``J_ex^# = J^+ diag(I, -I)`` folded in) and ``g`` of (44)."""
+    of (23) with ``J_ex^# = J^+ diag(I, -I)`` folded in) and ``g`` of (44); ``E`` is
+    ``R~ = R R_d^T`` (a nested list, ``E[i][j]``)."""
     m = cfg.m
     ch = kinematics.chain(model, q, prep.kin)
     cols = [c[:m] for c in kinematics.jacobian_columns(ch, ch.ee_p)]
@@ -224,21 +225,26 @@ def _kinematic_terms(model: Robot, prep: Prepared, gains: Gains, cfg: Controller
     # R~ = R R_d^T, R given by its columns: R~_ij = sum_k R[k][i] R_d[j][k].
     R_d = quat.to_matrix_entries(phi_d)
     R = ch.ee_R
-    E = [[la.dotn([R[k][i] for k in range(3)], R_d[j]) for j in range(3)] for i in range(3)]
-    e_phi = quat.from_matrix_entries(la.materialize(E), e_ref)
+    E = la.materialize([[la.dotn([R[k][i] for k in range(3)], R_d[j]) for j in range(3)]
+                        for i in range(3)])
+    e_phi = quat.from_matrix_entries(E, e_ref)
     # Each is read by many terms of the solve (and so is its derivative).
     cols, e_p, e_phi = la.materialize((cols, e_p, e_phi))
     v = [pd_d[i] + gains.K_p[i] * e_p[i] for i in range(3)]
     if m == 6:
         omega_d = traj.angular_velocity(t)
         v += [omega_d[i] - gains.K_o[i] * e_phi[1 + i] for i in range(3)]
-    if cfg.criteria:
-        g = la.entries(subtasks.auxiliary_velocity(
-            model, jnp.stack(list(q)), cfg.criteria, gains.weights, gains.k, task_rows=m,
-            obstacles=obstacles, adaptive_joint_limits=cfg.adaptive_joint_limits))
-    else:
-        g = [jnp.zeros_like(x) for x in q]
-    return (cols, la.materialize(v), g), (ch, e_p, e_phi)
+    return (cols, la.materialize(v), _auxiliary(model, gains, cfg, q, obstacles)), (ch, e_p,
+                                                                                    e_phi, E)
+
+
+def _auxiliary(model: Robot, gains: Gains, cfg: ControllerConfig, q, obstacles):
+    """``g`` of (44) at ``q``, ``n`` scalars (zeros without criteria)."""
+    if not cfg.criteria:
+        return [jnp.zeros_like(x) for x in q]
+    return la.entries(subtasks.auxiliary_velocity(
+        model, jnp.stack(list(q)), cfg.criteria, gains.weights, gains.k, task_rows=cfg.m,
+        obstacles=obstacles, adaptive_joint_limits=cfg.adaptive_joint_limits))
 
 
 def _factor(cfg: ControllerConfig, cols):
@@ -321,13 +327,58 @@ class TaskTerms(NamedTuple):
 def task_terms(model: Robot, prep: Prepared, gains: Gains, cfg: ControllerConfig, traj, t, q,
                qd, phi_d, e_ref, obstacles=None) -> TaskTerms:
     """The kinematics of :func:`motion`: ``J, v, g`` at ``(q, phi_d, t)`` and their
-    derivatives ``Jd, vd, gd`` along ``(qd, dphi_d/dt, 1)``, by one ``jax.jvp``."""
-    dphi_d = quat.derivative_entries(phi_d, traj.angular_velocity(t))
-    (cols, v, g), (dcols, dv, dg), (ch, e_p, e_phi) = jax.jvp(
-        lambda q_, phi_, t_: _kinematic_terms(model, prep, gains, cfg, traj, q_, phi_, t_,
-                                              e_ref, obstacles),
-        (list(q), list(phi_d), t), (list(qd), list(dphi_d), jnp.ones_like(t)), has_aux=True)
-    return TaskTerms(ch, e_p, e_phi, cols, v, g, dcols, dv, dg)
+    derivatives ``Jd, vd, gd`` along ``(qd, dphi_d/dt, 1)`` (with ``dphi_d/dt = B(phi_d)
+    omega_d / 2``, (15)), in closed form from the chain's velocities:
+
+    * each link's angular velocity ``w_j = sum_{k <= j} z_k qd_k`` and the velocity of each
+      joint's axis point ``s_i`` (a point of link ``i - 1``, as is its axis ``z_i``):
+      ``ds_i = ds_{i-1} + w_{i-1} x (s_i - s_{i-1})``, ``dz_i = w_{i-1} x z_i``; the tool
+      point's ``dp = ds_{n-1} + w_{n-1} x (p - s_{n-1})``;
+    * the columns ``(z_i x (p - s_i), z_i)`` differentiated by the product rule;
+    * ``e_p = p_d - p``: ``pd_d - dp``; ``R~ = R R_d^T``: ``dR~ = [w] R~ - R~ [omega_d]``
+      (``dR = [w] R`` for the tool's ``w = w_{n-1}``, ``dR_d = [omega_d] R_d``), and ``e_phi``
+      by the ``jvp`` of Shepperd's formula along it;
+    * the trajectory's terms by ``jvp`` in ``t`` (shared by the batch), ``g`` by ``jvp`` in
+      ``q`` along ``qd``.
+
+    The same values as the ``jvp`` of the whole (to round-off, ``tests/test_controller.py``)
+    for a fraction of its arithmetic."""
+    m = cfg.m
+    q, qd, phi_d = list(q), list(qd), list(phi_d)
+    (cols, v, g), (ch, e_p, e_phi, E) = _kinematic_terms(model, prep, gains, cfg, traj, q,
+                                                         phi_d, t, e_ref, obstacles)
+    p = ch.ee_p
+    zero = jnp.zeros_like(qd[0])
+    w = ds = (zero, zero, zero)  # link i - 1's angular velocity, the axis point s_i's velocity
+    rates = []  # (dz_i, z_i, s_i, ds_i)
+    for i, (z, s) in enumerate(zip(ch.axis, ch.axis_point, strict=True)):
+        # Every later link reads them: computed once.
+        if i:
+            ds = la.materialize(la.add3(ds, la.cross3(w, la.sub3(s, ch.axis_point[i - 1]))))
+        rates.append((la.cross3(w, z), z, s, ds))
+        w = la.materialize(la.add3(w, la.scale3(qd[i], z)))
+    dp = la.materialize(la.add3(ds, la.cross3(w, la.sub3(p, ch.axis_point[-1]))))
+    dcols = [(la.add3(la.cross3(dz, la.sub3(p, s)), la.cross3(z, la.sub3(dp, ds_i))) + dz)[:m]
+             for dz, z, s, ds_i in rates]
+    ones = jnp.ones_like(t)
+    (_, pd_d), (_, pdd_d) = jax.jvp(lambda t_: trajectory_mod.velocity(traj, t_), (t,), (ones,))
+    dv = [pdd_d[i] + gains.K_p[i] * (pd_d[i] - dp[i]) for i in range(3)]
+    if m == 6:
+        omega_d, domega_d = trajectory_mod.angular_acceleration(traj, t)
+        omega_d = la.vec3(omega_d)
+        # dR~ = [w] R~ - R~ [omega_d]: column j of [w] R~ is w x (column j of R~); row i of
+        # R~ [omega_d] is omega_d x (row i of R~), with the sign of a x b = -(b x a).
+        cols_E = [tuple(E[i][j] for i in range(3)) for j in range(3)]
+        wE = [la.cross3(w, c) for c in cols_E]  # wE[j][i] = ([w] R~)_ij
+        Ew = [la.cross3(row, omega_d) for row in E]  # Ew[i][j] = (R~ [omega_d])_ij
+        dE = [[wE[j][i] - Ew[i][j] for j in range(3)] for i in range(3)]
+        _, de_phi = jax.jvp(lambda E_: quat.from_matrix_entries(E_, e_ref), (E,), (dE,))
+        dv += [domega_d[i] - gains.K_o[i] * de_phi[1 + i] for i in range(3)]
+    if cfg.criteria:
+        _, dg = jax.jvp(lambda q_: _auxiliary(model, gains, cfg, q_, obstacles), (q,), (qd,))
+    else:
+        dg = [zero for _ in q]
+    return TaskTerms(ch, e_p, e_phi, cols, v, g, dcols, la.materialize(dv), dg)
 
 
 def motion(model: Robot, prep: Prepared, gains: Gains, cfg: ControllerConfig, traj, t, q, qd,
@@ -421,7 +472,7 @@ def reference(model: Robot, gains: Gains, cfg: ControllerConfig, traj, q, phi_d,
 
     ``e_ref (4,)``: the previous error quaternion, to keep ``e_phi``'s sign continuous.
     """
-    (cols, v, g), (_, e_p, e_phi) = _kinematic_terms(
+    (cols, v, g), (_, e_p, e_phi, _) = _kinematic_terms(
         model, prepare(model), gains, cfg, traj, la.entries(q), la.entries(phi_d), t,
         la.entries(e_ref), obstacles)
     _, _, qd_r = _reference_velocity(cfg, cols, v, g)
