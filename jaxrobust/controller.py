@@ -260,6 +260,9 @@ def _reference_velocity(cfg: ControllerConfig, cols, v, g):
     """``(factor, y, qd_r)``: ``qd_r = g + J^T y`` with ``(J J^T + lambda^2 I) y = v - J g``,
     i.e. ``J^+ v + (I - J^+ J) g`` by one solve; ``factor`` is the Cholesky factor."""
     factor = _factor(cfg, cols)
+    if not cfg.criteria:  # g = 0: the same values without its products (x * 0, x + 0)
+        y = la.cho_solve_list(factor, list(v))
+        return factor, y, la.transpose_times_columns(cols, y)
     y = la.cho_solve_list(factor, [a - b for a, b in zip(v, la.times_columns(cols, g),
                                                            strict=True)])
     qd_r = [a + b for a, b in zip(g, la.transpose_times_columns(cols, y), strict=True)]
@@ -398,18 +401,24 @@ def solved(cfg: ControllerConfig, k: TaskTerms) -> Motion:
         (J J^T + lambda^2 I) yd = vd - J gd - Jd qd_r - J (Jd^T y),
         qdd_r = gd + Jd^T y + J^T yd,
 
-    so the factorisation is done once and differentiated by hand.
+    so the factorisation is done once and differentiated by hand. Without criteria ``g = 0``,
+    and its terms are left out (the same values, without ``x * 0`` and ``x + 0``).
     """
     cols, v, g, dcols, dv, dg = k.cols, k.v, k.g, k.dcols, k.dv, k.dg
     factor, y, qd_r = _reference_velocity(cfg, cols, v, g)
     y, qd_r = la.materialize((y, qd_r))  # read by every term of qdd_r and of the law
     Jd_y = la.materialize(la.transpose_times_columns(dcols, y))
-    rhs = la.materialize([a - b - c - d for a, b, c, d in zip(
-        dv, la.times_columns(cols, dg), la.times_columns(dcols, qd_r),
-        la.times_columns(cols, Jd_y), strict=True)])
+    if cfg.criteria:
+        dv = [a - b for a, b in zip(dv, la.times_columns(cols, dg), strict=True)]
+    rhs = la.materialize([a - c - d for a, c, d in zip(
+        dv, la.times_columns(dcols, qd_r), la.times_columns(cols, Jd_y), strict=True)])
     yd = la.materialize(la.cho_solve_list(factor, rhs))
     JTyd = la.transpose_times_columns(cols, yd)
-    qdd_r = la.materialize([a + b + c for a, b, c in zip(dg, Jd_y, JTyd, strict=True)])
+    if cfg.criteria:
+        qdd_r = [a + b + c for a, b, c in zip(dg, Jd_y, JTyd, strict=True)]
+    else:
+        qdd_r = [b + c for b, c in zip(Jd_y, JTyd, strict=True)]
+    qdd_r = la.materialize(qdd_r)
     return Motion(k.chain, k.e_p, k.e_phi, qd_r, qdd_r, g, cols, factor)
 
 
