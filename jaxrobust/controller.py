@@ -350,19 +350,32 @@ def task_terms(model: Robot, prep: Prepared, gains: Gains, cfg: ControllerConfig
     q, qd, phi_d = list(q), list(qd), list(phi_d)
     (cols, v, g), (ch, e_p, e_phi, E) = _kinematic_terms(model, prep, gains, cfg, traj, q,
                                                          phi_d, t, e_ref, obstacles)
-    p = ch.ee_p
+    p, n = ch.ee_p, len(qd)
     zero = jnp.zeros_like(qd[0])
-    w = ds = (zero, zero, zero)  # link i - 1's angular velocity, the axis point s_i's velocity
-    rates = []  # (dz_i, z_i, s_i, ds_i)
+    # w: link i - 1's angular velocity; ds: the velocity of the axis point s_i (a point of
+    # link i - 1, as is its axis z_i); both zero at the base.
+    rates = []  # (dz_i, z_i, s_i, ds_i); the base's axis is at rest: None
     for i, (z, s) in enumerate(zip(ch.axis, ch.axis_point, strict=True)):
         # Every later link reads them: computed once.
-        if i:
+        if i == 0:
+            rates.append((None, z, s, None))
+            w = la.materialize(la.scale3(qd[0], z))
+            continue
+        if i > 1:
             ds = la.materialize(la.add3(ds, la.cross3(w, la.sub3(s, ch.axis_point[i - 1]))))
+        else:
+            ds = la.materialize(la.cross3(w, la.sub3(s, ch.axis_point[0])))
         rates.append((la.cross3(w, z), z, s, ds))
         w = la.materialize(la.add3(w, la.scale3(qd[i], z)))
-    dp = la.materialize(la.add3(ds, la.cross3(w, la.sub3(p, ch.axis_point[-1]))))
-    dcols = [(la.add3(la.cross3(dz, la.sub3(p, s)), la.cross3(z, la.sub3(dp, ds_i))) + dz)[:m]
-             for dz, z, s, ds_i in rates]
+    dp = la.materialize(la.add3(ds, la.cross3(w, la.sub3(p, ch.axis_point[-1]))) if n > 1
+                        else la.cross3(w, la.sub3(p, ch.axis_point[-1])))
+
+    def dcol(dz, z, s, ds_i):
+        if dz is None:
+            return (la.cross3(z, dp) + (zero, zero, zero))[:m]
+        return (la.add3(la.cross3(dz, la.sub3(p, s)), la.cross3(z, la.sub3(dp, ds_i))) + dz)[:m]
+
+    dcols = [dcol(*r) for r in rates]
     ones = jnp.ones_like(t)
     (_, pd_d), (_, pdd_d) = jax.jvp(lambda t_: trajectory_mod.velocity(traj, t_), (t,), (ones,))
     dv = [pdd_d[i] + gains.K_p[i] * (pd_d[i] - dp[i]) for i in range(3)]

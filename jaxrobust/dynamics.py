@@ -121,7 +121,6 @@ def newton_euler(ch: kinematics.Chain, inert: Inertials, x, y, ydd, gravity):
     same = y is x
     z, s = ch.axis, ch.axis_point
     zero = jnp.zeros_like(x[0])
-    wx = wy = wd = (zero, zero, zero)
     # Acceleration of the previous body's reference point; every base point moves
     # at -gravity.
     a = (zero, zero, zero) if gravity is None else la.scale3(-1.0, la.vec3(gravity))
@@ -133,15 +132,19 @@ def newton_euler(ch: kinematics.Chain, inert: Inertials, x, y, ydd, gravity):
         return la.add3(a, la.add3(la.cross3(wd, r), centripetal))
 
     for i in range(n):
-        # Acceleration of joint i's axis point, a point of the previous body.
-        a = transport(a, wd, wx, wy, la.sub3(s[i], ref))
         zx, zy = la.scale3(x[i], z[i]), la.scale3(y[i], z[i])
-        # wd + z ydd_i + Sym[w x z qd_i]
-        spin = la.cross3(wx, zx) if same else la.scale3(
-            0.5, la.add3(la.cross3(wx, zy), la.cross3(wy, zx)))
-        wd = la.add3(la.add3(wd, la.scale3(ydd[i], z[i])), spin)
-        wx = la.add3(wx, zx)
-        wy = wx if same else la.add3(wy, zy)
+        if i == 0:  # the base is at rest: no velocity terms (the same values, fewer ops)
+            wd, wx = la.scale3(ydd[0], z[0]), zx
+            wy = wx if same else zy
+        else:
+            # Acceleration of joint i's axis point, a point of the previous body.
+            a = transport(a, wd, wx, wy, la.sub3(s[i], ref))
+            # wd + z ydd_i + Sym[w x z qd_i]
+            spin = la.cross3(wx, zx) if same else la.scale3(
+                0.5, la.add3(la.cross3(wx, zy), la.cross3(wy, zx)))
+            wd = la.add3(la.add3(wd, la.scale3(ydd[i], z[i])), spin)
+            wx = la.add3(wx, zx)
+            wy = wx if same else la.add3(wy, zy)
         r = la.sub3(inert.c[i], s[i])
         a = transport(a, wd, wx, wy, r)  # now the COM's
         ref = inert.c[i]
