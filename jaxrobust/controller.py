@@ -354,17 +354,15 @@ def task_terms(model: Robot, prep: Prepared, gains: Gains, cfg: ControllerConfig
     zero = jnp.zeros_like(qd[0])
     # w: link i - 1's angular velocity; ds: the velocity of the axis point s_i (a point of
     # link i - 1, as is its axis z_i); both zero at the base.
-    rates = []  # (dz_i, z_i, s_i, ds_i); the base's axis is at rest: None
+    rates, ds = [], None  # rates: (dz_i, z_i, s_i, ds_i); the base's axis is at rest: None
     for i, (z, s) in enumerate(zip(ch.axis, ch.axis_point, strict=True)):
         # Every later link reads them: computed once.
         if i == 0:
             rates.append((None, z, s, None))
             w = la.materialize(la.scale3(qd[0], z))
             continue
-        if i > 1:
-            ds = la.materialize(la.add3(ds, la.cross3(w, la.sub3(s, ch.axis_point[i - 1]))))
-        else:
-            ds = la.materialize(la.cross3(w, la.sub3(s, ch.axis_point[0])))
+        step = la.cross3(w, la.sub3(s, ch.axis_point[i - 1]))
+        ds = la.materialize(step if ds is None else la.add3(ds, step))
         rates.append((la.cross3(w, z), z, s, ds))
         w = la.materialize(la.add3(w, la.scale3(qd[i], z)))
     dp = la.materialize(la.add3(ds, la.cross3(w, la.sub3(p, ch.axis_point[-1]))) if n > 1
