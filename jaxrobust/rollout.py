@@ -359,11 +359,13 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
         return ctl.joined(mo, la.small_call(lambda: ctl.effort(ctl.prepare(model), gains, ctrl,
                                                                mo, qd), name="effort"))
 
-    def plant_at(t, q, qd, tau, c):
-        """``qdd`` of the true plant under ``tau`` (n scalars) and the disturbance, with
-        what the (29) check reuses: its frames, inertials, friction and ``xi_d(t)``. Two
-        small calls (:func:`jaxrobust._linalg.small_call`), as the law is: the right-hand
-        side ``tau - xi_d - F - C qd - G``, then ``M^{-1}`` of it."""
+    def plant_at(t, q, qd, tau, c, then):
+        """``then(qdd)`` of the true plant's ``qdd`` under ``tau`` (n scalars) and the
+        disturbance, with what the (29) check reuses: its frames, inertials, friction and
+        ``xi_d(t)``. Two small calls (:func:`jaxrobust._linalg.small_call`), as the law is:
+        the right-hand side ``tau - xi_d - F - C qd - G``, then ``M^{-1}`` of it and
+        ``then`` (the RK4 stage's update, in the same call: outside a call each of its
+        values was a kernel of its own, 28 per stage)."""
         # Under cfg.checkpoint (reverse mode) the backward pass of each recomputes it inside
         # the call that transposes it: the stage's rematerialisation reads nothing else of
         # them, so a call of their residuals alone would compile as one kernel per fused loop
@@ -375,9 +377,9 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
         ch = c.chain if (shared and c is not None) else None
         rhs, parts = la.small_call(lambda: _plant_rhs(t, q, qd, tau, ch), reverse=cfg.checkpoint,
                                    name="plant_rhs")
-        qdd = la.small_call(lambda: dynamics.mass_solve(pdyn, parts[0], parts[1], rhs),
+        out = la.small_call(lambda: then(dynamics.mass_solve(pdyn, parts[0], parts[1], rhs)),
                             reverse=cfg.checkpoint, name="mass_solve")
-        return qdd, parts
+        return out, parts
 
     def _plant_rhs(t, q, qd, tau, ch):
         ch = kinematics.chain(plant, q) if ch is None else ch
@@ -436,23 +438,32 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
             x_i, k_sum, tau_held, s1 = carry
             q_i, qd_i, phi_i = x_i
             t_i = t + nodes[i] * dt
+            # The tableau's coefficients and omega_d(t_i) are shared by the batch: outside.
+            h_next, w_i = nodes[jnp.minimum(i + 1, 3)] * dt, weights[i]
+            omega_i = traj.angular_velocity(t_i)
+
+            def advance(qdd):  # (the next stage's state, k_sum) from this stage's qdd
+                k_i = (list(qd_i), list(qdd), list(quat.derivative_entries(phi_i, omega_i)))
+                return axpy(h_next, k_i, x), axpy(w_i, k_i, k_sum)
+
             if cfg.control == "zoh":
                 def first_stage(_):
                     c = law_at(t_i, q_i, qd_i, phi_i, e_ref, meas)
-                    qdd, parts = plant_at(t_i, q_i, qd_i, c.tau, c)
+                    xk, parts = plant_at(t_i, q_i, qd_i, c.tau, c, advance)
                     mqd = qd_i if meas_qd is None else [a + b for a, b in
                                                         zip(qd_i, meas_qd, strict=True)]
-                    return list(c.tau), qdd, la.small_call(
+                    return list(c.tau), xk, la.small_call(
                         lambda: stage1(c, qd_i, parts, mqd, first_step), name="stage1")
 
                 def later_stage(_):
-                    qdd, _ = plant_at(t_i, q_i, qd_i, tau_held, None)
-                    return tau_held, qdd, s1
+                    xk, _ = plant_at(t_i, q_i, qd_i, tau_held, None, advance)
+                    return tau_held, xk, s1
 
-                tau_held, qdd, s1 = jax.lax.cond(i == 0, first_stage, later_stage, None)
+                tau_held, (x_next, k_sum), s1 = jax.lax.cond(i == 0, first_stage, later_stage,
+                                                             None)
             else:
                 c = law_at(t_i, q_i, qd_i, phi_i, e_ref, meas)
-                qdd, parts = plant_at(t_i, q_i, qd_i, c.tau, c)
+                (x_next, k_sum), parts = plant_at(t_i, q_i, qd_i, c.tau, c, advance)
                 mqd = qd_i if meas_qd is None else [a + b for a, b in
                                                     zip(qd_i, meas_qd, strict=True)]
                 s1 = jax.lax.cond(
@@ -460,10 +471,6 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
                     lambda _: la.small_call(lambda: stage1(c, qd_i, parts, mqd, first_step),
                                             name="stage1"),
                     lambda _: s1, None)
-            dphi = list(quat.derivative_entries(phi_i, traj.angular_velocity(t_i)))
-            k_i = (list(qd_i), list(qdd), dphi)
-            k_sum = axpy(weights[i], k_i, k_sum)
-            x_next = axpy(nodes[jnp.minimum(i + 1, 3)] * dt, k_i, x)
             return x_next, k_sum, tau_held, s1
 
         zeros = lambda tree: jax.tree_util.tree_map(lambda a: jnp.zeros_like(a) + anchor, tree)
