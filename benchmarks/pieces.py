@@ -143,7 +143,7 @@ def main():
                                                          list(0.5 * qd), list(2.0 * qd)))
 
     pieces = [
-        ("law (28), nominal model (reference + jvp, W theta_hat, robust term)",
+        ("law (28), nominal model (reference and its derivatives, W theta_hat, robust term)",
          jax.vmap(law, (0, 0, 0, 0, None)), (q, qd, phi, e_ref, t)),
         ("frames of the chain (kinematics.chain)", jax.vmap(frames), (q,)),
         ("plant forward dynamics (frames, inertials, RNEA, CRBA, Cholesky)",

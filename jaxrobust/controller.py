@@ -15,8 +15,9 @@ the paper's blocks become
     W theta_hat = M^(q) qdd_r + C^(q, qd) qd_r + G^(q) + F^(qd)  (26) on the nominal model,
 
 with ``qdd_r`` the exact time derivative of ``qd_r(q, phi_d, t)`` along the
-closed loop's motion (one ``jax.jvp`` of the kinematics, the factorised solve
-differentiated by hand: :func:`law`). The identities (22), (24) and (37) are
+closed loop's motion (the kinematics' derivatives in closed form from the links'
+velocities, :func:`task_terms`; the factorised solve differentiated by hand,
+:func:`solved`). The identities (22), (24) and (37) are
 tests. The position-only task (``task="position"``, m = 3) drops the
 orientation rows: ``J_ex = J_p``, ``z_q = [r_q; e_p]``.
 

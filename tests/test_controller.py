@@ -5,7 +5,8 @@ derivative by ``jax.jvp`` of a Lyapunov function along the closed-loop vector
 field against the closed-form right-hand side the paper derives (with this
 package's convention ``J_ex = diag(I, -I) J``, see ``controller.py``); a null-space
 projector from ``numpy.linalg.pinv`` against the controller's Cholesky solve; the
-exact ``qdd_r`` (one ``jvp``) against a central difference in time; the polarised
+exact ``qdd_r`` against a central difference in time, and the closed-form derivatives it
+is built from against one ``jvp`` of the kinematics; the polarised
 RNEA ``W theta_hat`` against ``M qdd_r + C qd_r + G + F`` assembled in numpy.
 
 Cases: the PUMA 560 pose task (the paper's, ``I - J^+ J = 0``), the PUMA position
@@ -19,6 +20,7 @@ import numpy as np
 import pytest
 from conftest import assert_close
 
+from jaxrobust import _linalg as la
 from jaxrobust import controller as ctl
 from jaxrobust import dynamics, kinematics, robots
 from jaxrobust import quaternion as quat
@@ -235,7 +237,7 @@ def test_37_lyapunov_function_is_controller_lyapunov(case):
 
 
 def test_qdd_r_is_the_time_derivative_of_qd_r(case):
-    """``Control.qdd_r`` (one ``jvp``) against a central difference of ``qd_r(q, phi_d, t)``
+    """``Control.qdd_r`` (exact) against a central difference of ``qd_r(q, phi_d, t)``
     along the motion: ``q +- h qd``, ``phi_d +- h dphi_d/dt`` (renormalised), ``t +- h``."""
     _, model, traj, cfg, gains, states, out = case
 
@@ -250,6 +252,34 @@ def test_qdd_r_is_the_time_derivative_of_qd_r(case):
         fd = np.asarray(fwd - bwd) / (2 * H_FD)
         scale = np.max(np.abs(out["qdd_r"][s]))
         assert_close(out["qdd_r"][s] / scale, fd / scale, (0, 1e-7), err_msg=f"state {s}")
+
+
+def test_task_terms_derivatives_are_the_jvp_of_the_kinematics(case):
+    """``task_terms``' closed-form ``Jd, vd, gd`` (the links' velocities, ``dR~ = [w] R~ -
+    R~ [omega_d]``) against JAX's forward mode through the whole kinematics: one ``jax.jvp``
+    of ``J, v, g`` along ``(qd, dphi_d/dt, 1)``, with ``phi_d`` also off the unit sphere (as
+    inside an RK4 step)."""
+    _, model, traj, cfg, gains, states, out = case
+    prep = ctl.prepare(model)
+
+    @jax.jit
+    def both(q, qd, phi_d, t, e_ref):
+        q, qd, phi_d, e_ref = (la.entries(x) for x in (q, qd, phi_d, e_ref))
+        k = ctl.task_terms(model, prep, gains, cfg, traj, t, q, qd, phi_d, e_ref)
+        dphi = quat.derivative_entries(phi_d, traj.angular_velocity(t))
+        primal, tangent = jax.jvp(
+            lambda q_, phi_, t_: ctl._kinematic_terms(model, prep, gains, cfg, traj, q_, phi_,
+                                                      t_, e_ref, None)[0],
+            (q, phi_d, t), (qd, list(dphi), jnp.ones_like(t)))
+        return (k.cols, k.v, k.g, k.dcols, k.dv, k.dg), (*primal, *tangent)
+
+    for s, (q, qd, phi_d, t, _) in enumerate(zip(*states, strict=True)):
+        phi_d = phi_d * (1.0 + 2e-3 * (s % 3))
+        got, want = both(q, qd, phi_d, t, out["e_ref"][s])
+        for name, a, b in zip(("J", "v", "g", "Jd", "vd", "gd"), got, want, strict=True):
+            a, b = np.asarray(jax.tree.leaves(a)), np.asarray(jax.tree.leaves(b))
+            scale = max(np.max(np.abs(b)), 1e-300)
+            assert_close(a / scale, b / scale, (0, 1e-12), err_msg=f"state {s}: {name}")
 
 
 def test_nominal_term_is_M_qdd_r_plus_C_qd_r_plus_G_plus_F(case):
