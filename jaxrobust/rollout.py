@@ -306,8 +306,9 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
     The law's three parts (its kinematics: :func:`~jaxrobust.controller.task_terms`; ``qd_r``
     and ``qdd_r`` solved from them: :func:`~jaxrobust.controller.solved`; the model's dynamics
     and ``tau``: :func:`~jaxrobust.controller.effort`), the plant's two halves (its
-    right-hand side ``tau - xi_d - F - C qd - G``; ``M^{-1}`` of it), the stage-1 checks, the
-    step's metrics and the trace-point health are each one XLA:CPU small call
+    right-hand side ``tau - xi_d - F - C qd - G``; ``M^{-1}`` of it and the RK4 stage's
+    update), the stage-1 checks, the step's metrics and the trace-point health are each one
+    XLA:CPU small call
     (:func:`jaxrobust._linalg.small_call`, named after the region): one compiled function
     each, instead of one dispatched kernel per fused loop (session 20), in forward, ``jvp``
     and reverse mode alike (session 21).
