@@ -428,10 +428,11 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
     weights = jnp.asarray(RK4_WEIGHTS, dtype)
 
     def rk4(t, x, e_ref, meas, s1_init, first_step):
-        """One classical RK4 step from ``x = (q, qd, phi_d)`` at ``t``; also returns the
-        law's stage-1 summary. The four stages run as a loop over the tableau, so the
-        program holds one copy of the law and the plant (XLA compile time scales with
-        it); ``k_sum = k1 + 2 k2 + 2 k3 + k4``, summed in that order."""
+        """One classical RK4 step from ``x = (q, qd, phi_d)`` at ``t``: its ``k_sum``
+        (``rk4_end`` makes the new state of it) and the law's stage-1 summary. The four
+        stages run as a loop over the tableau, so the program holds one copy of the law and
+        the plant (XLA compile time scales with it); ``k_sum = k1 + 2 k2 + 2 k3 + k4``,
+        summed in that order."""
         axpy = lambda h, k_, y: jax.tree_util.tree_map(lambda a, b: a + h * b, y, k_)
         meas_qd = None if meas is None else meas[1]
 
@@ -482,9 +483,14 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
         # time unchanged within the spread, gradients equal to 4e-16.
         body = remat(stage) if cfg.checkpoint else stage
         _, k_sum, _, s1 = jax.lax.fori_loop(0, 4, body, (x, zeros(x), zeros(x[0]), s1_init))
+        return k_sum, s1
+
+    def rk4_end(x, k_sum):
+        """The step's new state ``x + dt/6 k_sum``, ``phi_d`` renormalised (inside the
+        step's judge call: outside a call each value was a kernel of its own)."""
         q, qd, phi = jax.tree_util.tree_map(lambda a, b: a + dt / 6.0 * b, x, k_sum)
         phi_n = la.safe_norm_seq(phi)
-        return (q, qd, [p / phi_n for p in phi]), s1
+        return q, qd, [p / phi_n for p in phi]
 
     zero = anchor
     s1_zero = _Stage1([zero] * n, (zero,) * 3, (zero,) * 4, [zero] * n, zero, zero, zero, zero)
@@ -506,8 +512,9 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
         else:
             meas = None
         x = (state.q, state.qd, state.phi_d)
-        x_new, c1 = rk4(t, x, state.e_ref, meas, s1_zero, None if noise is not None else k == 0)
-        return la.small_call(lambda: _judge(state, k, t, x, x_new, c1), name="judge"), None
+        k_sum, c1 = rk4(t, x, state.e_ref, meas, s1_zero, None if noise is not None else k == 0)
+        return la.small_call(lambda: _judge(state, k, t, x, rk4_end(x, k_sum), c1),
+                             name="judge"), None
 
     def _judge(state: State, k, t, x, x_new, c1) -> State:
         """The step's metrics, status and trace row, from its stage-1 law ``c1`` and the
