@@ -214,10 +214,10 @@ def prepare(model: Robot) -> Prepared:
 
 def _kinematic_terms(model: Robot, prep: Prepared, gains: Gains, cfg: ControllerConfig, traj,
                      q, phi_d, t, e_ref, obstacles):
-    """``((J columns, v, g), (chain, e_p, e_phi, E))`` at ``(q, phi_d, t)``: what ``qd_r`` is
-    built from, ``v = [pd_d + K_p e_p; omega_d - K_o e_eps]`` (the stacked task velocity
-    of (23) with ``J_ex^# = J^+ diag(I, -I)`` folded in) and ``g`` of (44); ``E`` is
-    ``R~ = R R_d^T`` (a nested list, ``E[i][j]``)."""
+    """``((J columns, v), (chain, e_p, e_phi, E))`` at ``(q, phi_d, t)``: what ``qd_r`` is
+    built from with ``g`` of (44) (:func:`_auxiliary`), ``v = [pd_d + K_p e_p; omega_d - K_o
+    e_eps]`` (the stacked task velocity of (23) with ``J_ex^# = J^+ diag(I, -I)`` folded in);
+    ``E`` is ``R~ = R R_d^T`` (a nested list, ``E[i][j]``)."""
     m = cfg.m
     ch = kinematics.chain(model, q, prep.kin)
     cols = [c[:m] for c in kinematics.jacobian_columns(ch, ch.ee_p)]
@@ -235,8 +235,7 @@ def _kinematic_terms(model: Robot, prep: Prepared, gains: Gains, cfg: Controller
     if m == 6:
         omega_d = traj.angular_velocity(t)
         v += [omega_d[i] - gains.K_o[i] * e_phi[1 + i] for i in range(3)]
-    return (cols, la.materialize(v), _auxiliary(model, gains, cfg, q, obstacles)), (ch, e_p,
-                                                                                    e_phi, E)
+    return (cols, la.materialize(v)), (ch, e_p, e_phi, E)
 
 
 def _auxiliary(model: Robot, gains: Gains, cfg: ControllerConfig, q, obstacles):
@@ -349,9 +348,9 @@ def task_terms(model: Robot, prep: Prepared, gains: Gains, cfg: ControllerConfig
     for a fraction of its arithmetic."""
     m = cfg.m
     q, qd, phi_d = list(q), list(qd), list(phi_d)
-    (cols, v, g), (ch, e_p, e_phi, E) = _kinematic_terms(model, prep, gains, cfg, traj, q,
-                                                         phi_d, t, e_ref, obstacles)
-    p, n = ch.ee_p, len(qd)
+    (cols, v), (ch, e_p, e_phi, E) = _kinematic_terms(model, prep, gains, cfg, traj, q, phi_d,
+                                                      t, e_ref, obstacles)
+    p = ch.ee_p
     zero = jnp.zeros_like(qd[0])
     # w: link i - 1's angular velocity; ds: the velocity of the axis point s_i (a point of
     # link i - 1, as is its axis z_i); both zero at the base.
@@ -366,8 +365,8 @@ def task_terms(model: Robot, prep: Prepared, gains: Gains, cfg: ControllerConfig
         ds = la.materialize(step if ds is None else la.add3(ds, step))
         rates.append((la.cross3(w, z), z, s, ds))
         w = la.materialize(la.add3(w, la.scale3(qd[i], z)))
-    dp = la.materialize(la.add3(ds, la.cross3(w, la.sub3(p, ch.axis_point[-1]))) if n > 1
-                        else la.cross3(w, la.sub3(p, ch.axis_point[-1])))
+    step = la.cross3(w, la.sub3(p, ch.axis_point[-1]))
+    dp = la.materialize(step if ds is None else la.add3(ds, step))
 
     def dcol(dz, z, s, ds_i):
         if dz is None:
@@ -389,10 +388,10 @@ def task_terms(model: Robot, prep: Prepared, gains: Gains, cfg: ControllerConfig
         dE = [[wE[j][i] - Ew[i][j] for j in range(3)] for i in range(3)]
         _, de_phi = jax.jvp(lambda E_: quat.from_matrix_entries(E_, e_ref), (E,), (dE,))
         dv += [domega_d[i] - gains.K_o[i] * de_phi[1 + i] for i in range(3)]
-    if cfg.criteria:
-        _, dg = jax.jvp(lambda q_: _auxiliary(model, gains, cfg, q_, obstacles), (q,), (qd,))
+    if cfg.criteria:  # g and its derivative from one jvp
+        g, dg = jax.jvp(lambda q_: _auxiliary(model, gains, cfg, q_, obstacles), (q,), (qd,))
     else:
-        dg = [zero for _ in q]
+        g = dg = [zero for _ in q]
     return TaskTerms(ch, e_p, e_phi, cols, v, g, dcols, la.materialize(dv), dg)
 
 
@@ -493,9 +492,11 @@ def reference(model: Robot, gains: Gains, cfg: ControllerConfig, traj, q, phi_d,
 
     ``e_ref (4,)``: the previous error quaternion, to keep ``e_phi``'s sign continuous.
     """
-    (cols, v, g), (_, e_p, e_phi, _) = _kinematic_terms(
-        model, prepare(model), gains, cfg, traj, la.entries(q), la.entries(phi_d), t,
-        la.entries(e_ref), obstacles)
+    q = la.entries(q)
+    (cols, v), (_, e_p, e_phi, _) = _kinematic_terms(
+        model, prepare(model), gains, cfg, traj, q, la.entries(phi_d), t, la.entries(e_ref),
+        obstacles)
+    g = _auxiliary(model, gains, cfg, q, obstacles)
     _, _, qd_r = _reference_velocity(cfg, cols, v, g)
     J = jnp.stack([jnp.stack([c[a] for c in cols]) for a in range(cfg.m)])
     return Reference(jnp.stack(qd_r), jnp.stack(e_p), jnp.stack(e_phi), jnp.stack(g), J)

@@ -268,8 +268,9 @@ def test_task_terms_derivatives_are_the_jvp_of_the_kinematics(case):
         k = ctl.task_terms(model, prep, gains, cfg, traj, t, q, qd, phi_d, e_ref)
         dphi = quat.derivative_entries(phi_d, traj.angular_velocity(t))
         primal, tangent = jax.jvp(
-            lambda q_, phi_, t_: ctl._kinematic_terms(model, prep, gains, cfg, traj, q_, phi_,
-                                                      t_, e_ref, None)[0],
+            lambda q_, phi_, t_: (*ctl._kinematic_terms(model, prep, gains, cfg, traj, q_, phi_,
+                                                        t_, e_ref, None)[0],
+                                  ctl._auxiliary(model, gains, cfg, q_, None)),
             (q, phi_d, t), (qd, list(dphi), jnp.ones_like(t)))
         return (k.cols, k.v, k.g, k.dcols, k.dv, k.dg), (*primal, *tangent)
 
