@@ -7,8 +7,8 @@ uncertainty) with XLA:CPU's per-thunk trace events on
 under ``jax.profiler.trace``, and sums each fused loop's measured duration over the
 scopes of the instructions it holds (split in proportion when a loop mixes scopes).
 Rows are "where: scope > inner scope", where = ``stage`` (two or more loops deep: the
-RK4 stage loop, and also the Jacobi sweeps of the trace-point health check,
-``eigvalsh_sym``), ``step`` (the step or trace-point loop) or ``main`` (once per
+RK4 stage loop, and also the bisection steps of the trace-point health check,
+``smallest_eigenvalue_sym``), ``step`` (the step or trace-point loop) or ``main`` (once per
 chunk: the draws, the plants, the mass matrices). The trace events slow the whole run
 several-fold, but each loop's own duration is measured around the loop alone, so
 read the shares, not the totals.
@@ -43,7 +43,8 @@ SCOPED = {  # module -> functions wrapped in a named scope of their own name
                  "gravity_terms"),
     "kinematics": ("chain", "jacobian_columns"),
     "quaternion": ("from_matrix_entries", "to_matrix_entries", "derivative_entries"),
-    "_linalg": ("cholesky", "cho_solve_list", "eigvalsh_sym", "gram_lower", "sincos"),
+    "_linalg": ("cholesky", "cho_solve_list", "smallest_eigenvalue_sym",
+                "tridiagonal_sym", "gram_lower", "sincos"),
 }
 
 

@@ -601,19 +601,6 @@ def _sincos_jvp(primals, tangents):
     return (c, s), (-s * dx, c * dx)
 
 
-def eigvalsh_jacobi(A, sweeps: int | None = None):
-    """Eigenvalues (unsorted) of a small symmetric ``(n, n)`` matrix by cyclic Jacobi
-    rotations, without LAPACK: :func:`eigvalsh_sym` on its entries.
-
-    XLA:CPU's batched LAPACK ``eigvalsh`` (``lapack_dsyevd_ffi``, which splits the batch
-    over a thread pool) deadlocked at random when two host devices ran it at the same
-    time (gdb: both device threads waiting on its ``BlockingCounter``); this is plain
-    arithmetic.
-    """
-    n = A.shape[-1]
-    return jnp.stack(eigvalsh_sym([[A[i, j] for j in range(n)] for i in range(n)], sweeps))
-
-
 def vec3(a):
     """``(3,)`` array -> tuple of three scalars."""
     return (a[0], a[1], a[2])
@@ -694,98 +681,122 @@ def congruence3(R, S):
     return (entry(0, 0), entry(1, 1), entry(2, 2), entry(0, 1), entry(1, 2), entry(0, 2))
 
 
-def _jacobi_rotation(app, aqq, apq, tiny):
-    """``(c, t)``, ``t = s / c``, of the Jacobi rotation that zeroes ``apq`` (Numerical
-    Recipes 11.1)."""
-    nz = jnp.abs(apq) > tiny
-    theta = (aqq - app) / (2.0 * jnp.where(nz, apq, 1.0))
-    t = jnp.where(theta >= 0, 1.0, -1.0) / (jnp.abs(theta) + jnp.sqrt(theta * theta + 1.0))
-    t = jnp.where(nz, t, 0.0)
-    c = 1.0 / jnp.sqrt(t * t + 1.0)
-    return c, t
-
-
-def eigvalsh_sym(A, sweeps: int | None = None):
-    """Eigenvalues (unsorted) of a small symmetric matrix given as a nested list
-    ``A[i][j]`` of scalars (only ``j >= i`` is read), by Jacobi rotations in the
-    round-robin (parallel) order.
-
-    A sweep zeroes every off-diagonal entry once, in ``N - 1`` rounds of ``N / 2``
-    disjoint rotations (``N`` = ``n`` rounded up to even; an odd ``n`` gets a zero row and
-    column that no rotation moves, and its zero is left out of the result). Convergence is
-    quadratic, as for the cyclic order: the default ``max(6, n)`` sweeps leave the
-    eigenvalues at round-off for the 3x3 to 7x7 matrices used here (measured against LAPACK
-    on 400 random SPD matrices per size plus near-singular, repeated and diagonal ones:
-    relative error 1.6e-15 at 5 and at 6 sweeps for n = 3, 6, 7; ``tests/test_linalg.py``).
-    Rotation ``(p, q)`` sets ``a_pq = 0``, moves ``t a_pq`` between ``a_pp`` and ``a_qq``
-    and turns the entries of rows ``p`` and ``q`` (Rutishauser's form, Numerical Recipes
-    11.1); an entry between two pairs of a round is turned by both rotations.
-
-    The matrix is held by position, each round rotates the pairs of positions ``(0, 1),
-    (2, 3), ...`` and then moves the entries to new positions by one fixed permutation
-    (the circle method of a round-robin tournament), so every round is the same code: one
-    loop body of ``~n^2 / 2`` materialised values, run ``sweeps x (N - 1)`` times, instead
-    of every rotation written out (~240 compiled kernels for 6x6, ``benchmarks/RESULTS.md``,
-    session 15). Scalar-level, for the hot path: every entry is one batch vector.
-    """
+def tridiagonal_sym(A):
+    """``(d, e)``: the diagonal (``n`` scalars) and off-diagonal (``n - 1``) of a
+    tridiagonal ``T = H^T A H`` orthogonally similar to a small symmetric ``A`` (nested
+    list of scalars, only ``A[i][j]``, ``j <= i``, read), by ``n - 2`` Householder
+    reflections (Golub & Van Loan, Algorithm 8.3.1): backward stable, so ``T``'s
+    eigenvalues are ``A``'s to ``~eps ||A||``. Reflection ``k`` maps column ``k`` below
+    the diagonal onto ``alpha e_1`` (``alpha = -sign(x_0) ||x||``, no cancellation) and
+    updates the trailing block as ``B - v w^T - w v^T``. Scalar-level, for the hot path."""
     n = len(A)
-    sweeps = max(6, n) if sweeps is None else sweeps
-    N = n + (n % 2)
-    zero = jnp.zeros_like(A[0][0])
-    tiny = jnp.finfo(jnp.result_type(A[0][0])).tiny
-    key = lambda i, j: (i, j) if i < j else (j, i)
-    pairs = [(i, j) for i in range(N) for j in range(i + 1, N)]
-    # Circle slot k sits at position pos[k]: slots (j, N - 1 - j) form the pair (2j, 2j + 1).
-    pos = [0] * N
-    for j in range(N // 2):
-        pos[j], pos[N - 1 - j] = 2 * j, 2 * j + 1
-    # After a round slot 0 stays, slot k takes slot k - 1's entry, slot 1 slot N - 1's.
-    src = [0, N - 1] + list(range(1, N - 1))
-    perm = [0] * N  # new position -> old position
-    for k in range(N):
-        perm[pos[k]] = pos[src[k]]
+    S = {(i, j): A[i][j] for i in range(n) for j in range(i + 1)}
+    at = lambda i, j: S[(i, j)] if i >= j else S[(j, i)]
+    d, e = [], []
+    for k in range(n - 2):
+        rows = list(range(k + 1, n))
+        x = [at(i, k) for i in rows]
+        xx = dotn(x, x)
+        nx = jnp.sqrt(xx)
+        alpha = jnp.where(x[0] >= 0, -nx, nx)
+        v = [x[0] - alpha] + x[1:]
+        vv = 2.0 * (xx + jnp.abs(x[0]) * nx)  # v . v, 0 only if x = 0 (then H = I)
+        beta = jnp.where(vv > 0, 2.0 / jnp.where(vv > 0, vv, 1.0), 0.0)
+        p = [beta * dotn([at(i, j) for j in rows], v) for i in rows]
+        K = 0.5 * beta * dotn(v, p)
+        # v and w feed every entry of the new block: computed once.
+        v, w = materialize((v, [pi - K * vi for pi, vi in zip(p, v, strict=True)]))
+        d.append(at(k, k))
+        e.append(alpha)
+        block = {(i, j): at(i, j) - v[a] * w[b] - w[a] * v[b]
+                 for a, i in enumerate(rows) for b, j in enumerate(rows[:a + 1])}
+        S.update(zip(block, materialize(list(block.values())), strict=True))
+    if n == 1:
+        return [at(0, 0)], []
+    return d + [at(n - 2, n - 2), at(n - 1, n - 1)], e + [at(n - 1, n - 2)]
 
-    def round_(_, carry):
-        d, u = list(carry[0]), dict(zip(pairs, carry[1], strict=True))
-        rot = []
-        for p in range(0, N, 2):
-            q = p + 1
-            apq = u[(p, q)]
-            c, t = materialize(_jacobi_rotation(d[p], d[q], apq, tiny))
-            s = t * c
-            rot.append((p, q, s, s / (1.0 + c)))
-            d[p], d[q] = d[p] - t * apq, d[q] + t * apq
-            u[(p, q)] = zero
-        for a, (p, q, s1, tau1) in enumerate(rot):
-            for r, s_, s2, tau2 in rot[a + 1:]:
-                # Rows p, q turned by this pair's rotation, then rows r, s_ by the other's.
-                new = {}
-                for x in (r, s_):
-                    axp, axq = u[key(x, p)], u[key(x, q)]
-                    new[(x, p)] = axp - s1 * (axq + tau1 * axp)
-                    new[(x, q)] = axq + s1 * (axp - tau1 * axq)
-                for y in (p, q):
-                    ary, asy = new[(r, y)], new[(s_, y)]
-                    u[key(r, y)] = ary - s2 * (asy + tau2 * ary)
-                    u[key(s_, y)] = asy + s2 * (ary - tau2 * asy)
-        d = materialize(d)
-        cross = [k for k in pairs if k[0] // 2 != k[1] // 2]  # the in-pair entries are 0
-        u.update(zip(cross, materialize([u[k] for k in cross]), strict=True))
-        d_new = tuple(d[perm[i]] for i in range(N))
-        u_new = tuple(u[key(perm[i], perm[j])] for i, j in pairs)
-        return d_new, u_new
 
-    d0 = tuple(A[i][i] if i < n else zero for i in range(N))
-    u0 = tuple(A[i][j] if j < n else zero for i, j in pairs)
-    rounds = sweeps * (N - 1)
-    d, _ = jax.lax.fori_loop(0, rounds, round_, (d0, u0))
-    if N == n:
-        return list(d)
-    at = n  # where the padding's zero ends up
-    inv = {perm[i]: i for i in range(N)}
-    for _ in range(rounds):
-        at = inv[at]
-    return [d[i] for i in range(N) if i != at]
+# Bisection steps of smallest_eigenvalue_sym: the bracket [0, min_i T_ii] halves each step,
+# so its width ends at 2^-52 min_i T_ii <= eps ||A||, the eigenvalue's own accuracy.
+BISECTION_STEPS = 52
+
+
+@jax.custom_jvp
+def smallest_eigenvalue_sym(A):
+    """The smallest eigenvalue of a small symmetric matrix given as a nested list ``A[i][j]``
+    of scalars (only ``j <= i`` is read): :func:`tridiagonal_sym`, then bisection with
+    Sylvester's law of inertia on ``T``.
+
+    ``lambda_min(T) <= min_i T_ii``, so the bracket starts as ``[0, min_i T_ii]`` (a
+    positive semi-definite ``A`` is assumed: ``0`` is returned for a rounding-negative
+    eigenvalue, where the caller clamps to ``0`` anyway). Each step tests whether ``T - x I``
+    is positive definite at the bracket's midpoint ``x``, by the signs of its leading minors
+    ``p_i = (d_i - x) p_{i-1} - e_{i-1}^2 p_{i-2}`` (all ``> 0`` iff definite; ``T`` is
+    scaled by its largest diagonal entry first, so the minors stay ``O(1)``), and keeps the
+    half that holds ``lambda_min``: after :data:`BISECTION_STEPS` steps the error is at most
+    ``2^-53 min_i T_ii``. Every step is the same ``~6 n`` multiply-adds and compares, no
+    division, for every sample: vectorised over a batch, where a Jacobi eigensolver's
+    rotations cost ~4x the arithmetic (``benchmarks/RESULTS.md``, session 26). The same
+    accuracy class as any backward-stable eigensolver of ``A``: ``~eps ||A||`` absolute
+    (against LAPACK in ``tests/test_linalg.py``).
+
+    Derivative: ``v^T dA v`` with ``v`` the unit eigenvector, by inverse iteration on
+    ``A - mu I``, ``mu`` just below ``lambda_min`` (Cholesky-factored once, three solves);
+    undefined, as for any eigensolver, where ``lambda_min`` is repeated."""
+    n = len(A)
+    d, e = tridiagonal_sym(A)
+    dmax = d[0]
+    for x in d[1:]:
+        dmax = jnp.maximum(dmax, x)
+    tiny = jnp.finfo(jnp.result_type(d[0])).tiny
+    scale = jnp.maximum(dmax, tiny)
+    inv = 1.0 / scale
+    d = [x * inv for x in d]
+    e2 = [(x * inv) * (x * inv) for x in e]
+    hi = d[0]
+    for x in d[1:]:
+        hi = jnp.minimum(hi, x)
+    hi = jnp.maximum(hi, 0.0)
+
+    def step(_, carry):
+        lo, h = carry
+        h = 0.5 * h
+        x = lo + h
+        p2, p1 = jnp.ones_like(x), d[0] - x
+        definite = p1 > 0
+        for i in range(1, n):
+            p2, p1 = p1, (d[i] - x) * p1 - e2[i - 1] * p2
+            definite = definite & (p1 > 0)
+        return jnp.where(definite, x, lo), h
+
+    lo, h = jax.lax.fori_loop(0, BISECTION_STEPS, step, (jnp.zeros_like(hi), hi))
+    return scale * (lo + 0.5 * h)
+
+
+@smallest_eigenvalue_sym.defjvp
+def _smallest_eigenvalue_jvp(primals, tangents):
+    (A,), (dA,) = primals, tangents
+    lam = smallest_eigenvalue_sym(A)
+    n = len(A)
+    scale = A[0][0]
+    for i in range(1, n):
+        scale = jnp.maximum(scale, A[i][i])
+    # Just below lambda_min: A - mu I is definite, and inverse iteration contracts the other
+    # eigenvectors by ~1e-8 ||A|| / (lambda_2 - lambda_min) per solve.
+    mu = lam - 1e-8 * scale - jnp.finfo(jnp.result_type(lam)).tiny
+    L = cholesky([[A[i][j] - mu if i == j else A[i][j] for j in range(i + 1)]
+                  for i in range(n)])
+    y = [jnp.ones_like(lam) + 0.6180339887498949 * i for i in range(n)]  # no symmetry
+    for _ in range(3):
+        y = cho_solve_list(L, y)
+        ny = safe_norm_seq(y)
+        y = [v / ny for v in y]
+    dlam = 0.0
+    for i in range(n):
+        dlam = dlam + y[i] * y[i] * dA[i][i]
+        for j in range(i):
+            dlam = dlam + 2.0 * y[i] * y[j] * dA[i][j]
+    return lam, dlam
 
 
 def entries(x) -> list:

@@ -627,10 +627,7 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
         A = la.gram_lower(cols)
         L = la.cholesky(A)
         manip = jnp.exp(sum(jnp.log(L[i][i]) for i in range(m)))
-        eig = la.eigvalsh_sym(la.full_from_lower(A))
-        lam = eig[0]
-        for e in eig[1:]:
-            lam = jnp.minimum(lam, e)
+        lam = la.smallest_eigenvalue_sym(A)
         return jnp.sqrt(jnp.maximum(lam, 0.0)), manip
 
     def outer(state: State, j):

@@ -9,24 +9,53 @@ from jaxrobust import _linalg as la
 
 
 @pytest.mark.parametrize("n", [3, 6, 7])
-def test_jacobi_eigenvalues_match_lapack(n, rng):
-    # The rollout's sigma_min uses la.eigvalsh_jacobi (LAPACK's batched eigvalsh
-    # deadlocked on two host devices): random SPD, nearly singular, already diagonal and
-    # repeated-eigenvalue matrices against NumPy's LAPACK.
+def test_smallest_eigenvalue_matches_lapack(n, rng):
+    # The rollout's sigma_min is la.smallest_eigenvalue_sym (Householder tridiagonalisation,
+    # then bisection; LAPACK's batched eigvalsh deadlocked on two host devices): random
+    # SPD, graded, nearly singular, already diagonal and repeated-eigenvalue matrices, and
+    # the zero matrix, against NumPy's LAPACK, to backward-stable accuracy.
     cases = []
-    for _ in range(20):
+    for _ in range(40):
         X = rng.normal(size=(n, n + 1))
         cases.append(X @ X.T)
+        D = np.diag(10.0 ** rng.uniform(-3, 0, n))
+        cases.append(D @ X @ X.T @ D)  # graded
     U = np.linalg.qr(rng.normal(size=(n, n)))[0]
     cases.append(U @ np.diag(np.r_[1e-9, np.ones(n - 1)]) @ U.T)  # near-singular
     cases.append(U @ np.diag(np.r_[2.0, 2.0, np.arange(1, n - 1)]) @ U.T)  # repeated
-    cases.append(np.diag(rng.uniform(0.5, 2.0, n)))  # nothing to rotate
+    cases.append(U @ np.diag(np.r_[0.5, 0.5, 0.5, np.arange(1, n - 2)]) @ U.T)
+    cases.append(np.diag(rng.uniform(0.5, 2.0, n)))  # nothing to reflect
+    cases.append(np.zeros((n, n)))
     A = np.stack(cases)
-    got = np.sort(np.asarray(jax.jit(jax.vmap(la.eigvalsh_jacobi))(jnp.asarray(A))), axis=1)
+    lower = lambda A: [[A[i, j] for j in range(i + 1)] for i in range(n)]
+    got = np.asarray(jax.jit(jax.vmap(lambda A: la.smallest_eigenvalue_sym(lower(A))))(
+        jnp.asarray(A)))
     want = np.linalg.eigvalsh(A)
-    scale = np.max(np.abs(want), axis=1, keepdims=True)
-    np.testing.assert_allclose(got, want, rtol=0, atol=1e-13 * float(np.max(scale)))
-    assert abs(got[20, 0] - 1e-9) < 1e-13  # the small one, to absolute round-off
+    scale = np.max(np.abs(want), axis=1)
+    assert np.all(np.abs(got - want[:, 0]) <= 4e-16 * n * np.maximum(scale, 1e-300)), \
+        float(np.max(np.abs(got - want[:, 0]) / np.maximum(scale, 1e-300)))
+    assert abs(got[80] - 1e-9) < 1e-15  # the small one, to absolute round-off
+    # The tridiagonal form holds every eigenvalue.
+    d, e = jax.jit(jax.vmap(lambda A: la.tridiagonal_sym(lower(A))))(jnp.asarray(A))
+    T = np.zeros_like(A)
+    for i in range(n):
+        T[:, i, i] = d[i]
+        if i < n - 1:
+            T[:, i + 1, i] = T[:, i, i + 1] = e[i]
+    np.testing.assert_allclose(np.linalg.eigvalsh(T), want, rtol=0,
+                               atol=4e-15 * float(np.max(scale)))
+    # Derivative: v^T dA v of the unit eigenvector (forward and reverse mode).
+    for A0 in A[[0, 1, 80]]:
+        dA = rng.normal(size=(n, n))
+        dA = dA + dA.T
+        f = lambda A: la.smallest_eigenvalue_sym(lower(A))
+        _, dlam = jax.jvp(f, (jnp.asarray(A0),), (jnp.asarray(dA),))
+        w, V = np.linalg.eigh(A0)
+        v = V[:, 0]
+        np.testing.assert_allclose(float(dlam), v @ dA @ v, rtol=1e-9, atol=1e-12)
+        g = np.asarray(jax.grad(f)(jnp.asarray(A0)))  # reads the lower triangle only
+        np.testing.assert_allclose(np.sum(g * np.tril(dA)), v @ dA @ v, rtol=1e-9,
+                                   atol=1e-12)
 
 
 def test_sincos_matches_libm_to_two_ulp_and_differentiates(rng):
