@@ -117,7 +117,7 @@ def main():
         plant = model.replace(mass=mass)
         dp = dynamics.dyn_params(plant)
         ch = kinematics.chain(plant, list(q))
-        return dp, ch, dynamics.inertials(dp, ch)
+        return dp, ch, dynamics.inertials(dp, ch), dynamics.robot_links(plant, dp=dp)
 
     def law(q, qd, phi, e_ref, t):
         c = ctl.law(model, ctl.prepare(model), gains, cfg, traj, t, list(q), list(qd),
@@ -128,28 +128,28 @@ def main():
         return jnp.stack(kinematics.chain(model, list(q)).ee_p)
 
     def forward_dynamics(q, qd, mass):
-        dp, ch, inert = plant_parts(q, mass)
-        return jnp.stack(dynamics.forward_dynamics_terms(dp, ch, inert, list(qd),
+        dp, ch, _, lk = plant_parts(q, mass)
+        return jnp.stack(dynamics.forward_dynamics_terms(dp, lk, ch, list(qd),
                                                          [x * 0 for x in list(qd)]))
 
     def mass_matrix(q, mass):
-        dp, ch, inert = plant_parts(q, mass)
+        dp, ch, inert, _ = plant_parts(q, mass)
         M = dynamics.composite_mass_matrix(dp, ch, inert)
         return jnp.stack([jnp.stack(r) for r in M])
 
     def w_theta(q, qd, mass):
-        dp, ch, inert = plant_parts(q, mass)
-        return jnp.stack(dynamics.reference_torque_terms(dp, ch, inert, list(qd),
+        dp, ch, _, lk = plant_parts(q, mass)
+        return jnp.stack(dynamics.reference_torque_terms(dp, lk, ch, list(qd),
                                                          list(0.5 * qd), list(2.0 * qd)))
 
     pieces = [
         ("law (28), nominal model (reference and its derivatives, W theta_hat, robust term)",
          jax.vmap(law, (0, 0, 0, 0, None)), (q, qd, phi, e_ref, t)),
         ("frames of the chain (kinematics.chain)", jax.vmap(frames), (q,)),
-        ("plant forward dynamics (frames, inertials, RNEA, CRBA, Cholesky)",
+        ("plant forward dynamics (frames, RNEA in joint frames, inertials, CRBA, Cholesky)",
          jax.vmap(forward_dynamics), (q, qd, mass)),
         ("  of which: mass matrix (frames, inertials, CRBA)", jax.vmap(mass_matrix), (q, mass)),
-        ("W theta, bilinear Newton-Euler (frames, inertials)", jax.vmap(w_theta),
+        ("W theta, bilinear Newton-Euler in joint frames (frames)", jax.vmap(w_theta),
          (q, qd, mass)),
     ]
     rows = []

@@ -182,7 +182,7 @@ class Law(NamedTuple):
     level (the closed loop's form, see :mod:`jaxrobust._linalg`): vectors are lists of
     scalars, ``cols`` the task
     Jacobian's ``n`` columns (``m``-tuples), ``factor`` the Cholesky factor of
-    ``J J^T + lambda^2 I``, ``chain`` the model's frames at ``q``, ``inert`` its inertials."""
+    ``J J^T + lambda^2 I``, ``chain`` the model's frames at ``q``."""
 
     tau: list  # n, N m
     e_p: tuple  # 3, m
@@ -196,7 +196,6 @@ class Law(NamedTuple):
     cols: list
     factor: list
     chain: kinematics.Chain
-    inert: dynamics.Inertials  # the model's, at ``chain``
 
 
 class Prepared(NamedTuple):
@@ -205,10 +204,12 @@ class Prepared(NamedTuple):
 
     kin: kinematics.KinParams
     dyn: dynamics.DynParams
+    links: dynamics.Links
 
 
 def prepare(model: Robot) -> Prepared:
-    return Prepared(kinematics.kin_params(model), dynamics.dyn_params(model))
+    kin, dyn = kinematics.kin_params(model), dynamics.dyn_params(model)
+    return Prepared(kin, dyn, dynamics.robot_links(model, kin, dyn))
 
 
 
@@ -291,7 +292,6 @@ class Effort(NamedTuple):
     r_q: list  # n, rad/s
     W_hat: list  # n, N m
     rho_q: jax.Array  # ()
-    inert: dynamics.Inertials  # the model's, at the motion's frames
 
 
 def law(model: Robot, prep: Prepared, gains: Gains, cfg: ControllerConfig, traj, t, q, qd,
@@ -308,7 +308,7 @@ def law(model: Robot, prep: Prepared, gains: Gains, cfg: ControllerConfig, traj,
 def joined(mo: Motion, ef: Effort) -> Law:
     """The :class:`Law` of its two halves."""
     return Law(ef.tau, mo.e_p, mo.e_phi, ef.r_q, mo.qd_r, mo.qdd_r, ef.W_hat, ef.rho_q, mo.g,
-               mo.cols, mo.factor, mo.chain, ef.inert)
+               mo.cols, mo.factor, mo.chain)
 
 
 class TaskTerms(NamedTuple):
@@ -441,31 +441,34 @@ def effort(prep: Prepared, gains: Gains, cfg: ControllerConfig, mo: Motion, qd) 
     qd = list(qd)
     r_q = [qd_r[j] - qd[j] for j in range(n)]
     dp = prep.dyn
-    inert = dynamics.inertials(dp, ch)
-    W = dynamics.reference_torque_terms(dp, ch, inert, qd, qd_r, qdd_r)
+    W = dynamics.reference_torque_terms(dp, prep.links, ch, qd, qd_r, qdd_r)
     F = dynamics.friction_terms(dp, qd)
     W_hat = la.materialize([W[j] + F[j] for j in range(n)])
     err = task_error_terms(cfg, e_p, e_phi)
     rho = rho_q(gains, la.safe_norm_seq(r_q + err))
-    tau = la.materialize(_torque(cfg, gains, dp, ch, inert, mo.cols, e_p, e_phi, r_q, qd,
-                                 qdd_r, W_hat, F, rho))
-    return Effort(tau, r_q, W_hat, rho, inert)
+    tau = la.materialize(_torque(cfg, gains, prep, ch, mo.cols, e_p, e_phi, r_q, qd, qdd_r,
+                                 W_hat, F, rho))
+    return Effort(tau, r_q, W_hat, rho)
 
 
-def _torque(cfg: ControllerConfig, gains: Gains, dp, ch, inert, cols, e_p, e_phi, r_q, qd,
+def _torque(cfg: ControllerConfig, gains: Gains, prep: Prepared, ch, cols, e_p, e_phi, r_q, qd,
             qdd_r, W_hat, F, rho) -> list:
     """``tau`` of ``cfg.law`` (module docstring), ``n`` scalars, from the law's common
     terms: ``W_hat`` = ``W theta_hat`` of (26), ``F`` = ``F^(qd)``, ``rho`` = ``rho_q``."""
     n = len(r_q)
     if cfg.law == "computed_torque":
         # Lambda = diag(M^)^{-1} K_q: the diagonal of M^ Lambda r_q is K_q r_q.
-        M = dynamics.composite_mass_matrix(dp, ch, inert)
+        dp = prep.dyn
+        M = dynamics.composite_mass_matrix(dp, ch, dynamics.inertials(dp, ch))
         a = [qdd_r[j] + gains.K_q[j] * r_q[j] / M[j][j] for j in range(n)]
-        ID = dynamics.reference_torque_terms(dp, ch, inert, qd, qd, a)  # M^ a + C^ qd + G^
+        ID = dynamics.reference_torque_terms(dp, prep.links, ch, qd, qd, a)  # M^ a + C^ qd + G^
         return [ID[j] + F[j] for j in range(n)]
     # J_ex^T [e_p; e_eps] with J_ex = diag(I, -I) J (pose) or J_p (position).
     err_ex = list(e_p) + [-e for e in e_phi[1:]] if cfg.m == 6 else list(e_p)
-    ff = dynamics.gravity_terms(dp, ch, inert) if cfg.law == "pd_gravity" else W_hat
+    if cfg.law == "pd_gravity":
+        ff = dynamics.gravity_terms(prep.dyn, ch, dynamics.inertials(prep.dyn, ch))
+    else:
+        ff = W_hat
     tau = [ff[j] + gains.K_q[j] * r_q[j] + la.dotn(cols[j], err_ex) for j in range(n)]
     if cfg.law == "robust":
         gain = rho**2 / (la.safe_norm_seq(r_q) * rho + gains.eps)
@@ -528,10 +531,11 @@ def lyapunov(model: Robot, cfg: ControllerConfig, q, r_q, e_p, e_phi):
                                                                    la.entries(e_phi))
 
 
-def lyapunov_terms(cfg: ControllerConfig, dp, ch, inert, r_q, e_p, e_phi):
-    """:func:`lyapunov` from the model's frames and inertials (scalars in, a scalar out):
-    ``r_q^T M r_q / 2`` by the links' velocities (:func:`dynamics.kinetic_energy_terms`)."""
-    return dynamics.kinetic_energy_terms(dp, ch, inert, r_q) + _task_lyapunov(cfg, e_p, e_phi)
+def lyapunov_terms(cfg: ControllerConfig, dp, ch, r_q, e_p, e_phi):
+    """:func:`lyapunov` from the model's frames (scalars in, a scalar out): ``r_q^T M r_q / 2``
+    by the links' velocities (:func:`dynamics.kinetic_energy_terms`)."""
+    return (dynamics.kinetic_energy_terms(dp, ch, dynamics.inertials(dp, ch), r_q)
+            + _task_lyapunov(cfg, e_p, e_phi))
 
 
 def _task_lyapunov(cfg: ControllerConfig, e_p, e_phi):

@@ -1,18 +1,20 @@
 """Rigid-body dynamics ``M(q) qdd + C(q, qd) qd + G(q) + F(qd) = tau`` of a :class:`Robot`.
 
-Algorithms, for one sample, unrolled over the static number of links in the
-world frame (every vector below is expressed in world coordinates), written at
+Algorithms, for one sample, unrolled over the static number of links, written at
 scalar level (3-tuples, see :mod:`jaxrobust._linalg`) so that under ``vmap``
 each quantity is one contiguous batch array; each recursion's state is
 materialised once per link (:func:`jaxrobust._linalg.materialize`):
 
-* :func:`inverse_dynamics` is the recursive Newton-Euler algorithm (RNEA):
-  velocities and accelerations outward, forces and moments inward, moments
-  taken about each joint's axis point. Gravity enters as a base acceleration.
-* :func:`gravity_terms` is ``G(q)`` from the subtrees' first moments (no pass).
-* :func:`mass_matrix` is the composite-rigid-body form (one column per joint:
-  the force and moment that a unit acceleration of that joint alone needs),
-  plus the reflected rotor inertia on the diagonal.
+* :func:`inverse_dynamics` is the recursive Newton-Euler algorithm (RNEA) in joint
+  frames (:class:`Links`, :func:`newton_euler`): velocities and accelerations
+  outward, forces and moments inward, each link's in the frame whose ``z`` axis is
+  its joint's, where its inertia is a constant (no world-frame inertia tensor is
+  formed). Gravity enters as a base acceleration.
+* :func:`gravity_terms` is ``G(q)`` from the subtrees' first moments (no pass), in
+  the world frame (:func:`inertials`).
+* :func:`mass_matrix` is the composite-rigid-body form in the world frame (one
+  column per joint: the force and moment that a unit acceleration of that joint
+  alone needs), plus the reflected rotor inertia on the diagonal.
 * :func:`reference_torque` and :func:`coriolis_times` are one *bilinear*
   Newton-Euler pass (:func:`newton_euler`) for the Christoffel product
   ``C(q, x) y``.
@@ -82,8 +84,8 @@ class Inertials(NamedTuple):
 
 
 def inertials(dp: DynParams, ch: kinematics.Chain) -> Inertials:
-    """The links' masses, COMs and inertia tensors in the world frame
-    (materialised: every Newton-Euler and mass-matrix term reads them)."""
+    """The links' masses, COMs and inertia tensors in the world frame (materialised: every
+    mass-matrix term reads them)."""
     c, I = [], []
     for i in range(len(dp.mass)):
         c.append(la.add3(ch.p[i], la.rotate3(ch.R[i], dp.com[i])))
@@ -91,89 +93,267 @@ def inertials(dp: DynParams, ch: kinematics.Chain) -> Inertials:
     return Inertials(list(dp.mass), *la.materialize((c, I)))
 
 
+class JointInertials(NamedTuple):
+    """Per link, in its joint frame (:class:`Links`): ``mass[i]`` kg, the COM ``com[i]``
+    (3-tuple, m) and the inertia about the COM ``I[i]`` (symmetric 6-tuple, kg m^2):
+    constants of the link (for a Monte Carlo plant, of the sample), prepared once outside a
+    loop."""
+
+    mass: list
+    com: list
+    I: list
+
+
+def joint_inertials(kp: kinematics.KinParams, convention: str, dp: DynParams) -> JointInertials:
+    """:class:`JointInertials` from the link-frame inertials of :func:`dyn_params`."""
+    if convention == "modified":  # the joint frame is the link frame
+        return JointInertials(list(dp.mass), list(dp.com), list(dp.inertia))
+    # Standard DH: link i's data are given in frame i = J_i Tz(d_i) Tx(a_i) Rx(alpha_i).
+    com, inertia = [], []
+    for i in range(len(dp.mass)):
+        ca, sa = kp.ca[i], kp.sa[i]
+        Rx = ((1.0, 0.0, 0.0), (0.0, ca, sa), (0.0, -sa, ca))  # columns of Rx(alpha_i)
+        com.append(la.add3((kp.a[i], 0.0, kp.d[i]), la.rotate3(Rx, dp.com[i])))
+        inertia.append(la.congruence3(Rx, dp.inertia[i]))
+    return JointInertials(list(dp.mass), com, inertia)
+
+
+class Links(NamedTuple):
+    """What :func:`newton_euler` needs of a robot besides its joint angles, at scalar level,
+    in *joint frames*: frame ``J_i`` is attached to link ``i`` with its ``z`` axis along joint
+    ``i``'s axis and its origin on it (modified DH: link frame ``i`` itself; standard DH:
+    frame ``i - 1`` turned by ``theta_i``, so ``J_i = J_{i-1} Tz(d_{i-1}) Tx(a_{i-1})
+    Rx(alpha_{i-1}) Rz(theta_i)``). ``J_{i-1}``'s coordinates turn into ``J_i``'s by
+    ``(Rx(alpha~_i) Rz(theta_i))^T``, with the twist ``ca[i], sa[i]`` (``cos, sin alpha~_i``;
+    None for standard DH's first joint: no twist), and ``J_i``'s origin sits at ``p[i]``
+    (a 3-tuple in ``J_{i-1}``'s coordinates, entries None where structurally zero; None for
+    standard DH's first joint). ``base_R``: the base's rotation (columns, world frame);
+    ``J_{-1}`` is the base frame. ``inert``: the links' :class:`JointInertials`."""
+
+    ca: list
+    sa: list
+    p: list
+    base_R: tuple
+    inert: JointInertials
+
+
+def links(kp: kinematics.KinParams, convention: str, inert: JointInertials) -> Links:
+    """:class:`Links` of a robot's geometry :func:`~jaxrobust.kinematics.kin_params` and its
+    :func:`joint_inertials`."""
+    n = len(kp.ca)
+    if convention == "modified":  # Craig: frame i = frame i-1 Rx(alpha) Tx(a) Rz(theta) Tz(d)
+        p = [(kp.a[i], -kp.sa[i] * kp.d[i], kp.ca[i] * kp.d[i]) for i in range(n)]
+        return Links(list(kp.ca), list(kp.sa), p, kp.base_R, inert)
+    p = [None] + [(kp.a[i - 1], None, kp.d[i - 1]) for i in range(1, n)]
+    return Links([None] + list(kp.ca[:-1]), [None] + list(kp.sa[:-1]), p, kp.base_R, inert)
+
+
+def robot_links(robot: Robot, kp: kinematics.KinParams | None = None,
+                dp: DynParams | None = None) -> Links:
+    """:class:`Links` of ``robot`` (its :func:`~jaxrobust.kinematics.kin_params` and
+    :func:`dyn_params` when not given)."""
+    kp = kinematics.kin_params(robot) if kp is None else kp
+    dp = dyn_params(robot) if dp is None else dp
+    return links(kp, robot.convention, joint_inertials(kp, robot.convention, dp))
+
+
+# Structural zeros: None in a 3-tuple is an exact 0 known when tracing. XLA keeps x * 0 and
+# x + 0 for floats (they differ for NaN, inf and -0), so the joint frames' sparse axes and
+# offsets (e_3, standard DH's (a, 0, d), the base at rest) would otherwise cost real ops.
+def _mul(a, b):
+    return None if a is None or b is None else a * b
+
+
+def _add(a, b):
+    return b if a is None else a if b is None else a + b
+
+
+def _sub(a, b):
+    if b is None:
+        return a
+    return -b if a is None else a - b
+
+
+def _add3(u, v):
+    return tuple(_add(a, b) for a, b in zip(u, v, strict=True))
+
+
+def _cross3(a, b):
+    return (_sub(_mul(a[1], b[2]), _mul(a[2], b[1])), _sub(_mul(a[2], b[0]), _mul(a[0], b[2])),
+            _sub(_mul(a[0], b[1]), _mul(a[1], b[0])))
+
+
+def _scale3(s, v):
+    return tuple(_mul(s, x) for x in v)
+
+
+def _sym_mv3(S, v):
+    """``S v``, ``S = (xx, yy, zz, xy, yz, xz)`` symmetric."""
+    xx, yy, zz, xy, yz, xz = S
+    row = lambda a, b, c: _add(_add(_mul(a, v[0]), _mul(b, v[1])), _mul(c, v[2]))
+    return (row(xx, xy, xz), row(xy, yy, yz), row(xz, yz, zz))
+
+
+def _to_joint(c, s, ca, sa, v):
+    """``(Rx(alpha) Rz(theta))^T v``: ``J_{i-1}``'s coordinates into ``J_i``'s (``ca`` None:
+    no twist)."""
+    if ca is None:
+        u1, u2 = v[1], v[2]
+    else:
+        u1, u2 = _add(_mul(ca, v[1]), _mul(sa, v[2])), _sub(_mul(ca, v[2]), _mul(sa, v[1]))
+    return (_add(_mul(c, v[0]), _mul(s, u1)), _sub(_mul(c, u1), _mul(s, v[0])), u2)
+
+
+def _from_joint(c, s, ca, sa, v):
+    """``Rx(alpha) Rz(theta) v``: ``J_i``'s coordinates into ``J_{i-1}``'s."""
+    w0, w1 = _sub(_mul(c, v[0]), _mul(s, v[1])), _add(_mul(s, v[0]), _mul(c, v[1]))
+    if ca is None:
+        return (w0, w1, v[2])
+    return (w0, _sub(_mul(ca, w1), _mul(sa, v[2])), _add(_mul(sa, w1), _mul(ca, v[2])))
+
+
 def _sym_product(op, x, y, same):
     """The symmetric bilinear form of a quadratic ``op``: ``op(x, x)`` when ``same``,
     else ``(op(x, y) + op(y, x)) / 2``."""
     if same:
         return op(x, x)
-    return la.scale3(0.5, la.add3(op(x, y), op(y, x)))
+    return _scale3(0.5, _add3(op(x, y), op(y, x)))
 
 
-def newton_euler(ch: kinematics.Chain, inert: Inertials, x, y, ydd, gravity):
-    """Newton-Euler over precomputed frames and inertials, no armature: ``n`` scalars
+def newton_euler(lk: Links, cos, sin, x, y, ydd, gravity):
+    """Newton-Euler in joint frames (:class:`Links`), no armature: ``n`` scalars
 
-        ``M(q) ydd + Gamma(x, y) + G(q)``  (``G`` only if ``gravity`` (3 scalars) is not None),
+        ``M(q) ydd + Gamma(x, y) + G(q)``  (``G`` only if ``gravity`` (3 scalars, world
+        frame) is not None),
 
-    with ``Gamma(x, y) = C(q, x) y`` the Christoffel velocity product, a symmetric
-    bilinear form whose diagonal ``Gamma(x, x) = C(q, x) x`` is what the classical
-    RNEA computes. Each velocity product of the classical pass (``w x (w x r)``,
-    ``w x I w``, ``w x z qd_i``) is replaced by its symmetrised bilinear form in the
-    angular velocities of ``x`` and of ``y``: this equals the polarisation
-    ``[RNEA(x + y) - RNEA(x) - RNEA(y)] / 2``, in one pass (Niemeyer & Slotine's
-    modified Newton-Euler for the Slotine-Li law). Passing the same object for ``x``
-    and ``y`` gives the classical RNEA.
+    at the joint angles ``theta_i`` given by ``cos``, ``sin``, with ``Gamma(x, y) = C(q, x)
+    y`` the Christoffel velocity product, a symmetric bilinear form whose diagonal
+    ``Gamma(x, x) = C(q, x) x`` is what the classical RNEA computes. Each velocity product
+    of the classical pass (``w x (w x r)``, ``w x I w``, ``w x z qd_i``) is replaced by its
+    symmetrised bilinear form in the angular velocities of ``x`` and of ``y``: this equals
+    the polarisation ``[RNEA(x + y) - RNEA(x) - RNEA(y)] / 2``, in one pass (Niemeyer &
+    Slotine's modified Newton-Euler for the Slotine-Li law). Passing the same object for
+    ``x`` and ``y`` gives the classical RNEA.
 
-    Velocities and accelerations go outward, forces and moments inward; moments
-    are taken about each joint's axis point, gravity enters as the base
-    acceleration ``-gravity``.
+    Link ``i``'s velocities, accelerations, forces and moments are kept in its joint frame
+    ``J_i`` (Craig's outward-inward form): the joint's axis is ``e_3`` and its point the
+    origin, the link's inertia is a constant there, and a vector passes from one frame to
+    the next by two plane rotations (12 operations), so the world-frame inertia tensors
+    are never formed. Gravity enters as the base's acceleration ``-gravity``; moments are
+    taken about each joint's origin, so ``tau_i`` is ``n_i``'s third entry.
     """
-    n = len(ch.axis)
+    n = len(cos)
     same = y is x
-    z, s = ch.axis, ch.axis_point
-    zero = jnp.zeros_like(x[0])
-    # Acceleration of the previous body's reference point; every base point moves
-    # at -gravity.
-    a = (zero, zero, zero) if gravity is None else la.scale3(-1.0, la.vec3(gravity))
-    ref = s[0]
+    none3 = (None, None, None)
+    # The previous joint frame's angular velocities (of x and of y), angular acceleration
+    # and its origin's acceleration, in its own coordinates: the base is at rest.
+    wx = wy = wd = none3
+    if gravity is None:
+        a = none3
+    else:
+        X, Y, Z = lk.base_R
+        g = la.vec3(gravity)
+        a = (-la.dot3(X, g), -la.dot3(Y, g), -la.dot3(Z, g))
+
+    A = None  # the previous link's acceleration operator (below); None: the base, at rest
     forces, moments = [], []
-
-    def transport(a, wd, wx, wy, r):  # a + wd x r + Sym[wx x (wy x r)]
-        centripetal = _sym_product(lambda u, v: la.cross3(u, la.cross3(v, r)), wx, wy, same)
-        return la.add3(a, la.add3(la.cross3(wd, r), centripetal))
-
     for i in range(n):
-        zx, zy = la.scale3(x[i], z[i]), la.scale3(y[i], z[i])
-        if i == 0:  # the base is at rest: no velocity terms (the same values, fewer ops)
-            wd, wx = la.scale3(ydd[0], z[0]), zx
-            wy = wx if same else zy
+        c, s, ca, sa, p = cos[i], sin[i], lk.ca[i], lk.sa[i], lk.p[i]
+        # Joint i's origin, a point of the previous link: a + A p in J_{i-1}, then in J_i.
+        if p is not None and A is not None:
+            a = _add3(a, _matvec3(A, p))
+        a = _to_joint(c, s, ca, sa, a)
+        ux = _to_joint(c, s, ca, sa, wx)
+        uy = ux if same else _to_joint(c, s, ca, sa, wy)
+        ud = _to_joint(c, s, ca, sa, wd)
+        # w += e3 x_i; wd += e3 ydd_i + Sym[u x e3 x_i], with u x e3 = (u_1, -u_0, 0).
+        if same:
+            spin = (_mul(x[i], ux[1]), _sub(None, _mul(x[i], ux[0])), None)
         else:
-            # Acceleration of joint i's axis point, a point of the previous body.
-            a = transport(a, wd, wx, wy, la.sub3(s[i], ref))
-            # wd + z ydd_i + Sym[w x z qd_i]
-            spin = la.cross3(wx, zx) if same else la.scale3(
-                0.5, la.add3(la.cross3(wx, zy), la.cross3(wy, zx)))
-            wd = la.add3(la.add3(wd, la.scale3(ydd[i], z[i])), spin)
-            wx = la.add3(wx, zx)
-            wy = wx if same else la.add3(wy, zy)
-        r = la.sub3(inert.c[i], s[i])
-        a = transport(a, wd, wx, wy, r)  # now the COM's
-        ref = inert.c[i]
+            spin = _scale3(0.5, (_add(_mul(y[i], ux[1]), _mul(x[i], uy[1])),
+                                 _sub(None, _add(_mul(y[i], ux[0]), _mul(x[i], uy[0]))), None))
+        wx = (ux[0], ux[1], _add(ux[2], x[i]))
+        wy = wx if same else (uy[0], uy[1], _add(uy[2], y[i]))
+        wd = _add3(ud, _add3(spin, (None, None, ydd[i])))
         # The recursion's state feeds every later link: computed once.
-        wx, wy, wd, a = la.materialize((wx, wy, wd, a))
+        wx, wy, wd, a = (tuple(_materialize_entries(v)) for v in (wx, wy, wd, a))
         if same:
             wy = wx
-        Ii = inert.I[i]
-        gyro = _sym_product(lambda u, v, Ii=Ii: la.cross3(u, la.sym_mv3(Ii, v)), wx, wy, same)
-        forces.append(la.scale3(inert.mass[i], a))
-        moments.append(la.add3(la.sym_mv3(Ii, wd), gyro))
+        # A point r of this link accelerates at a + A r: A = [wd]x + Sym[wx (wy . ) - (wx . wy)]
+        # (the symmetrised u x (v x r) = ((u . r) v + (v . r) u) / 2 - (u . v) r), read by its
+        # COM and by the next joint's origin, so it is formed (and computed) once.
+        A = _materialize_matrix(_acceleration_operator(wx, wy, wd, same))
+        r = lk.inert.com[i]
+        ac = _add3(a, _matvec3(A, r))
+        Ii = lk.inert.I[i]
+        Iw = lambda v, Ii=Ii: _sym_mv3(Ii, v)
+        gyro = _sym_product(lambda u, v: _cross3(u, Iw(v)), wx, wy, same)
+        # The link's force and moment, read by both halves of the inward pass: computed once.
+        F, N = (tuple(_materialize_entries(v)) for v in (_scale3(lk.inert.mass[i], ac),
+                                                          _add3(Iw(wd), gyro)))
+        forces.append(F)
+        moments.append(N)
     tau = [None] * n
     f_next = n_next = None
     for i in reversed(range(n)):
-        n_i = la.add3(moments[i], la.cross3(la.sub3(inert.c[i], s[i]), forces[i]))
         f_i = forces[i]
+        n_i = _add3(moments[i], _cross3(lk.inert.com[i], f_i))
         if f_next is not None:
-            f_i = la.add3(f_i, f_next)
-            n_i = la.add3(la.add3(n_i, n_next), la.cross3(la.sub3(s[i + 1], s[i]), f_next))
-        f_i, n_i = la.materialize((f_i, n_i))
-        tau[i] = la.dot3(z[i], n_i)
+            j = i + 1
+            Rf = _from_joint(cos[j], sin[j], lk.ca[j], lk.sa[j], f_next)
+            Rn = _from_joint(cos[j], sin[j], lk.ca[j], lk.sa[j], n_next)
+            f_i = _add3(f_i, Rf)
+            n_i = _add3(_add3(n_i, Rn), _cross3(lk.p[j], Rf) if lk.p[j] is not None else none3)
+        f_i, n_i = (tuple(_materialize_entries(v)) for v in (f_i, n_i))
+        zero = jnp.zeros_like(x[0])
+        tau[i] = zero if n_i[2] is None else n_i[2]
         f_next, n_next = f_i, n_i
     return tau
 
 
+def _acceleration_operator(wx, wy, wd, same):
+    """``A`` (rows of 3-tuples) with ``A r = wd x r + Sym[wx x (wy x r)]``."""
+    if same:
+        S = [[_mul(wx[i], wx[j]) for j in range(3)] for i in range(3)]
+    else:
+        S = [[_mul(0.5, _add(_mul(wy[i], wx[j]), _mul(wx[i], wy[j]))) for j in range(3)]
+             for i in range(3)]
+    uv = _add(_add(S[0][0], S[1][1]), S[2][2])  # wx . wy
+    skew = ((None, _sub(None, wd[2]), wd[1]), (wd[2], None, _sub(None, wd[0])),
+            (_sub(None, wd[1]), wd[0], None))
+    return tuple(tuple(_add(_sub(S[i][j], uv) if i == j else S[i][j], skew[i][j])
+                       for j in range(3)) for i in range(3))
+
+
+def _matvec3(A, r):
+    return tuple(_add(_add(_mul(row[0], r[0]), _mul(row[1], r[1])), _mul(row[2], r[2]))
+                 for row in A)
+
+
+def _materialize_matrix(A):
+    return tuple(tuple(_materialize_entries(row)) for row in A)
+
+
+def _materialize_entries(v):
+    """:func:`jaxrobust._linalg.materialize` of a 3-tuple's computed entries (structural
+    zeros stay None)."""
+    vals = la.materialize([x for x in v if x is not None])
+    it = iter(vals)
+    return [None if x is None else next(it) for x in v]
+
+
 def _setup(robot: Robot, q):
+    """One sample's frames, parameters and world-frame inertials."""
     ch = kinematics.chain(robot, q)
     dp = dyn_params(robot)
     return ch, dp, inertials(dp, ch)
+
+
+def _links(robot: Robot, q):
+    """One sample's frames, parameters and :class:`Links`."""
+    kp = kinematics.kin_params(robot)
+    dp = dyn_params(robot)
+    return kinematics.chain(robot, q, kp), dp, robot_links(robot, kp, dp)
 
 
 def _vector(xs):
@@ -185,9 +365,9 @@ def _vector(xs):
 
 def inverse_dynamics(robot: Robot, q, qd, qdd):
     """Joint torques ``M qdd + C qd + G`` ``(n,)`` N m (friction excluded) by RNEA."""
-    ch, dp, inert = _setup(robot, q)
+    ch, dp, lk = _links(robot, q)
     qd, qdd = la.entries(qd), la.entries(qdd)
-    tau = newton_euler(ch, inert, qd, qd, qdd, dp.gravity)
+    tau = newton_euler(lk, ch.cos, ch.sin, qd, qd, qdd, dp.gravity)
     return _vector([t + a * x for t, a, x in zip(tau, dp.armature, qdd, strict=True)])
 
 
@@ -203,14 +383,15 @@ def reference_torque(robot: Robot, q, qd, qd_r, qdd_r):
 
     which :func:`newton_euler` evaluates in one pass (no ``C`` is formed).
     """
-    ch, dp, inert = _setup(robot, q)
-    return _vector(reference_torque_terms(dp, ch, inert, la.entries(qd), la.entries(qd_r),
+    ch, dp, lk = _links(robot, q)
+    return _vector(reference_torque_terms(dp, lk, ch, la.entries(qd), la.entries(qd_r),
                                           la.entries(qdd_r)))
 
 
-def reference_torque_terms(dp: DynParams, ch, inert: Inertials, qd, qd_r, qdd_r):
-    """:func:`reference_torque` from the robot's frames ``ch`` and inertials, ``n`` scalars."""
-    W = newton_euler(ch, inert, qd, qd_r, qdd_r, dp.gravity)
+def reference_torque_terms(dp: DynParams, lk: Links, ch, qd, qd_r, qdd_r):
+    """:func:`reference_torque` from the robot's :class:`Links` and its frames ``ch`` (only
+    their joint angles' ``cos``, ``sin`` are read), ``n`` scalars."""
+    W = newton_euler(lk, ch.cos, ch.sin, qd, qd_r, qdd_r, dp.gravity)
     return [W[i] + dp.armature[i] * qdd_r[i] for i in range(len(W))]
 
 
@@ -321,29 +502,30 @@ def friction_terms(dp: DynParams, qd):
 
 def forward_dynamics(robot: Robot, q, qd, tau):
     """Joint accelerations ``qdd (n,)`` rad/s^2 from ``tau (n,)`` N m, friction included."""
-    ch, dp, inert = _setup(robot, q)
+    ch, dp, lk = _links(robot, q)
     qd = la.entries(qd)
     F = friction_terms(dp, qd)
-    return _vector(forward_dynamics_terms(dp, ch, inert, qd,
+    return _vector(forward_dynamics_terms(dp, lk, ch, qd,
                                           [tau[i] - F[i] for i in range(robot.dof)]))
 
 
-def forward_dynamics_terms(dp: DynParams, ch, inert, qd, tau):
+def forward_dynamics_terms(dp: DynParams, lk: Links, ch, qd, tau):
     """``M^{-1} (tau - C qd - G)`` as ``n`` scalars (friction not included), by an
     unrolled Cholesky solve: :func:`bias_terms`, then :func:`mass_solve`."""
-    h = bias_terms(dp, ch, inert, qd)
-    return mass_solve(dp, ch, inert, [tau[i] - h[i] for i in range(len(h))])
+    h = bias_terms(dp, lk, ch, qd)
+    return mass_solve(dp, ch, [tau[i] - h[i] for i in range(len(h))])
 
 
-def bias_terms(dp: DynParams, ch, inert, qd):
+def bias_terms(dp: DynParams, lk: Links, ch, qd):
     """``C(q, qd) qd + G(q)`` as ``n`` scalars: one Newton-Euler pass at ``qdd = 0``."""
-    return newton_euler(ch, inert, qd, qd, [jnp.zeros_like(x) for x in qd], dp.gravity)
+    return newton_euler(lk, ch.cos, ch.sin, qd, qd, [None] * len(qd), dp.gravity)
 
 
-def mass_solve(dp: DynParams, ch, inert, rhs):
-    """``M(q)^{-1} rhs`` as ``n`` scalars: the composite-rigid-body mass matrix and an
-    unrolled Cholesky solve."""
-    return la.cho_solve_list(la.cholesky(composite_mass_matrix(dp, ch, inert)), list(rhs))
+def mass_solve(dp: DynParams, ch, rhs):
+    """``M(q)^{-1} rhs`` as ``n`` scalars: the world-frame inertials at the frames ``ch``,
+    the composite-rigid-body mass matrix and an unrolled Cholesky solve."""
+    M = composite_mass_matrix(dp, ch, inertials(dp, ch))
+    return la.cho_solve_list(la.cholesky(M), list(rhs))
 
 
 def coriolis_matrix(robot: Robot, q, qd):
@@ -357,9 +539,9 @@ def coriolis_matrix(robot: Robot, q, qd):
 def coriolis_times(robot: Robot, q, qd, v):
     """``C(q, qd) v`` ``(n,)`` for the Christoffel ``C``, without forming it: the
     bilinear Newton-Euler pass of :func:`newton_euler`, gravity- and acceleration-free."""
-    ch, _, inert = _setup(robot, q)
-    zero = [jnp.zeros_like(qd[0])] * len(qd)
-    return _vector(newton_euler(ch, inert, la.entries(qd), la.entries(v), zero, None))
+    ch, _, lk = _links(robot, q)
+    return _vector(newton_euler(lk, ch.cos, ch.sin, la.entries(qd), la.entries(v),
+                                [None] * len(qd), None))
 
 
 def plant_terms(robot: Robot, q, qd):
@@ -367,8 +549,9 @@ def plant_terms(robot: Robot, q, qd):
     forward-dynamics step needs."""
     ch, dp, inert = _setup(robot, q)
     M = la.materialize(composite_mass_matrix(dp, ch, inert))
+    lk = robot_links(robot, dp=dp)
     qd = la.entries(qd)
-    return jnp.stack([jnp.stack(row) for row in M]), _vector(bias_terms(dp, ch, inert, qd))
+    return jnp.stack([jnp.stack(row) for row in M]), _vector(bias_terms(dp, lk, ch, qd))
 
 
 def kinetic_energy(robot: Robot, q, qd):

@@ -36,7 +36,8 @@ class Frames(NamedTuple):
 class Chain(NamedTuple):
     """:class:`Frames` at scalar level (see :mod:`jaxrobust._linalg`): per link ``i`` the
     rotation ``R[i]`` as three column 3-tuples, the origin ``p[i]``, joint ``i``'s axis
-    ``axis[i]`` and point ``axis_point[i]`` as 3-tuples; the tool frame ``ee_R, ee_p``."""
+    ``axis[i]`` and point ``axis_point[i]`` as 3-tuples; the tool frame ``ee_R, ee_p``; the
+    joint angles' ``cos`` and ``sin``."""
 
     R: list
     p: list
@@ -44,6 +45,8 @@ class Chain(NamedTuple):
     axis_point: list
     ee_R: tuple
     ee_p: tuple
+    cos: list  # cos theta_i, theta_i = q_i + offset_i (the joint-frame Newton-Euler pass reads
+    sin: list  # these, not the world frames: jaxrobust.dynamics.newton_euler)
 
 
 class KinParams(NamedTuple):
@@ -116,7 +119,7 @@ def chain(robot: Robot, q, kp: KinParams | None = None) -> Chain:
         ps.append(p)
     ee_p = la.add3(p, la.rotate3(R, kp.tool_p))
     ee_R = tuple(la.rotate3(R, col) for col in kp.tool_R)
-    return Chain(Rs, ps, axes, points, *la.materialize((ee_R, ee_p)))
+    return Chain(Rs, ps, axes, points, *la.materialize((ee_R, ee_p)), cos, sin)
 
 
 def jacobian_columns(c: Chain, point):

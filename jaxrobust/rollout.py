@@ -321,6 +321,10 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
     anchor = _batch_anchor(dtype, plant, model, gains, traj, disturbance, init, key, noise,
                            obstacles)
     pdyn = dynamics.dyn_params(plant)
+    # The plant's inertials in its joint frames, per sample, once (jaxrobust.dynamics.Links);
+    # its geometry, shared by the batch, is read inside the loop bodies (plant_links).
+    pjoint = dynamics.joint_inertials(kinematics.kin_params(plant), plant.convention, pdyn)
+    plant_links = lambda: dynamics.links(kinematics.kin_params(plant), plant.convention, pjoint)
     limits = lambda: [la.entries(x) for x in (plant.tau_max, plant.q_min, plant.q_max)]
     shared = noise is None and _same_kinematics(plant, model)
     amp, freq, phase = (jnp.asarray(a) for a in (disturbance.amplitude, disturbance.freq,
@@ -362,10 +366,10 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
 
     def plant_at(t, q, qd, tau, c, then):
         """``then(qdd)`` of the true plant's ``qdd`` under ``tau`` (n scalars) and the
-        disturbance, with what the (29) check reuses: its frames, inertials, friction and
-        ``xi_d(t)``. Two small calls (:func:`jaxrobust._linalg.small_call`), as the law is:
-        the right-hand side ``tau - xi_d - F - C qd - G``, then ``M^{-1}`` of it and
-        ``then`` (the RK4 stage's update, in the same call: outside a call each of its
+        disturbance, with what the (29) check reuses: its frames, friction and ``xi_d(t)``.
+        Two small calls (:func:`jaxrobust._linalg.small_call`), as the law is: the
+        right-hand side ``tau - xi_d - F - C qd - G`` (Newton-Euler in joint frames), then
+        ``M^{-1}`` of it (the world-frame inertials and the mass matrix) and ``then`` (the RK4 stage's update, in the same call: outside a call each of its
         values was a kernel of its own, 28 per stage)."""
         # Under cfg.checkpoint (reverse mode) the backward pass of each recomputes it inside
         # the call that transposes it: the stage's rematerialisation reads nothing else of
@@ -378,36 +382,35 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
         ch = c.chain if (shared and c is not None) else None
         rhs, parts = la.small_call(lambda: _plant_rhs(t, q, qd, tau, ch), reverse=cfg.checkpoint,
                                    name="plant_rhs")
-        out = la.small_call(lambda: then(dynamics.mass_solve(pdyn, parts[0], parts[1], rhs)),
+        out = la.small_call(lambda: then(dynamics.mass_solve(pdyn, parts[0], rhs)),
                             reverse=cfg.checkpoint, name="mass_solve")
         return out, parts
 
     def _plant_rhs(t, q, qd, tau, ch):
         ch = kinematics.chain(plant, q) if ch is None else ch
-        inert = dynamics.inertials(pdyn, ch)
         F = dynamics.friction_terms(pdyn, qd)
         xi = xi_at(t)
         if cfg.saturate:
             tau_max = limits()[0]
             tau = [jnp.clip(x, -u, u) for x, u in zip(tau, tau_max, strict=True)]
-        h = dynamics.bias_terms(pdyn, ch, inert, qd)
+        h = dynamics.bias_terms(pdyn, plant_links(), ch, qd)
         rhs = [a - b - c_ - d for a, b, c_, d in zip(tau, xi, F, h, strict=True)]
-        return rhs, (ch, inert, F, xi)
+        return rhs, (ch, F, xi)
 
     def stage1(c: ctl.Law, qd, plant_parts, meas_qd, first_step) -> _Stage1:
-        ch, inert, F, xi = plant_parts
+        ch, F, xi = plant_parts
         z = c.r_q + ctl.task_error_terms(ctrl, c.e_p, c.e_phi)
         e_N = ctl.subtask_error(c, meas_qd)
         if cfg.check_assumption:
             # (29) on the true plant at the true state: W theta of the plant, with the
             # law's qd_r, qdd_r, plus its friction and the disturbance, against W_hat.
-            def ratio29(pdyn, ch, inert, qd, qd_r, qdd_r, F, xi, W_hat, rho_q):
-                W = dynamics.reference_torque_terms(pdyn, ch, inert, qd, qd_r, qdd_r)
+            def ratio29(pdyn, lk, ch, qd, qd_r, qdd_r, F, xi, W_hat, rho_q):
+                W = dynamics.reference_torque_terms(pdyn, lk, ch, qd, qd_r, qdd_r)
                 diff = [w + f + x - wh for w, f, x, wh in zip(W, F, xi, W_hat, strict=True)]
                 return la.safe_norm_seq(diff) / rho_q
 
-            ratio = ratio29(*frozen("assumption", (pdyn, ch, inert, qd, c.qd_r, c.qdd_r, F, xi,
-                                                   c.W_hat, c.rho_q)))
+            ratio = ratio29(*frozen("assumption", (pdyn, plant_links(), ch, qd, c.qd_r,
+                                                   c.qdd_r, F, xi, c.W_hat, c.rho_q)))
         else:
             ratio = jnp.zeros_like(c.rho_q)
         # V(0) of Theorem 1 from the law's own frames and inertials, at the first step only
@@ -421,8 +424,7 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
                        la.safe_norm_seq(z), la.safe_norm_seq(e_N), ratio, V)
 
     def _lyapunov(c: ctl.Law):
-        return ctl.lyapunov_terms(ctrl, ctl.prepare(model).dyn, c.chain, c.inert, c.r_q, c.e_p,
-                                  c.e_phi)
+        return ctl.lyapunov_terms(ctrl, ctl.prepare(model).dyn, c.chain, c.r_q, c.e_p, c.e_phi)
 
     nodes = jnp.asarray(RK4_NODES, dtype)
     weights = jnp.asarray(RK4_WEIGHTS, dtype)
