@@ -133,8 +133,8 @@ def main():
                                                          [x * 0 for x in list(qd)]))
 
     def mass_matrix(q, mass):
-        dp, ch, inert, _ = plant_parts(q, mass)
-        M = dynamics.composite_mass_matrix(dp, ch, inert)
+        dp, ch, _, lk = plant_parts(q, mass)
+        M = dynamics.composite_mass_matrix(dp, lk, ch)
         return jnp.stack([jnp.stack(r) for r in M])
 
     def w_theta(q, qd, mass):
@@ -146,9 +146,10 @@ def main():
         ("law (28), nominal model (reference and its derivatives, W theta_hat, robust term)",
          jax.vmap(law, (0, 0, 0, 0, None)), (q, qd, phi, e_ref, t)),
         ("frames of the chain (kinematics.chain)", jax.vmap(frames), (q,)),
-        ("plant forward dynamics (frames, RNEA in joint frames, inertials, CRBA, Cholesky)",
+        ("plant forward dynamics (frames; RNEA, CRBA in joint frames; Cholesky)",
          jax.vmap(forward_dynamics), (q, qd, mass)),
-        ("  of which: mass matrix (frames, inertials, CRBA)", jax.vmap(mass_matrix), (q, mass)),
+        ("  of which: mass matrix (frames, CRBA in joint frames)", jax.vmap(mass_matrix),
+         (q, mass)),
         ("W theta, bilinear Newton-Euler in joint frames (frames)", jax.vmap(w_theta),
          (q, qd, mass)),
     ]

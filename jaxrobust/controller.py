@@ -459,7 +459,7 @@ def _torque(cfg: ControllerConfig, gains: Gains, prep: Prepared, ch, cols, e_p, 
     if cfg.law == "computed_torque":
         # Lambda = diag(M^)^{-1} K_q: the diagonal of M^ Lambda r_q is K_q r_q.
         dp = prep.dyn
-        M = dynamics.composite_mass_matrix(dp, ch, dynamics.inertials(dp, ch))
+        M = dynamics.composite_mass_matrix(dp, prep.links, ch)
         a = [qdd_r[j] + gains.K_q[j] * r_q[j] / M[j][j] for j in range(n)]
         ID = dynamics.reference_torque_terms(dp, prep.links, ch, qd, qd, a)  # M^ a + C^ qd + G^
         return [ID[j] + F[j] for j in range(n)]

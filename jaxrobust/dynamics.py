@@ -12,9 +12,10 @@ materialised once per link (:func:`jaxrobust._linalg.materialize`):
   formed). Gravity enters as a base acceleration.
 * :func:`gravity_terms` is ``G(q)`` from the subtrees' first moments (no pass), in
   the world frame (:func:`inertials`).
-* :func:`mass_matrix` is the composite-rigid-body form in the world frame (one
-  column per joint: the force and moment that a unit acceleration of that joint
-  alone needs), plus the reflected rotor inertia on the diagonal.
+* :func:`mass_matrix` is the composite-rigid-body form (one column per joint: the
+  force and moment that a unit acceleration of that joint alone needs), its
+  composites in joint frames and its entries in the world frame, plus the reflected
+  rotor inertia on the diagonal.
 * :func:`reference_torque` and :func:`coriolis_times` are one *bilinear*
   Newton-Euler pass (:func:`newton_euler`) for the Christoffel product
   ``C(q, x) y``.
@@ -84,8 +85,8 @@ class Inertials(NamedTuple):
 
 
 def inertials(dp: DynParams, ch: kinematics.Chain) -> Inertials:
-    """The links' masses, COMs and inertia tensors in the world frame (materialised: every
-    mass-matrix term reads them)."""
+    """The links' masses, COMs and inertia tensors in the world frame (materialised), for
+    :func:`gravity_terms`, :func:`kinetic_energy_terms` and :func:`potential_energy`."""
     c, I = [], []
     for i in range(len(dp.mass)):
         c.append(la.add3(ch.p[i], la.rotate3(ch.R[i], dp.com[i])))
@@ -287,7 +288,7 @@ def newton_euler(lk: Links, cos, sin, x, y, ydd, gravity):
         ac = _add3(a, _matvec3(A, r))
         Ii = lk.inert.I[i]
         Iw = lambda v, Ii=Ii: _sym_mv3(Ii, v)
-        gyro = _sym_product(lambda u, v: _cross3(u, Iw(v)), wx, wy, same)
+        gyro = _sym_product(lambda u, v, Iw=Iw: _cross3(u, Iw(v)), wx, wy, same)
         # The link's force and moment, read by both halves of the inward pass: computed once.
         F, N = (tuple(_materialize_entries(v)) for v in (_scale3(lk.inert.mass[i], ac),
                                                           _add3(Iw(wd), gyro)))
@@ -425,48 +426,86 @@ def gravity_terms(dp: DynParams, ch: kinematics.Chain, inert: Inertials):
     return tau
 
 
-def composite_mass_matrix(dp: DynParams, ch: kinematics.Chain, inert: Inertials):
+def _turn_sym(c, s, ca, sa, S):
+    """``R S R^T`` of a symmetric ``S = (xx, yy, zz, xy, yz, xz)``, ``R = Rx(alpha) Rz(theta)``
+    (``J_i``'s coordinates into ``J_{i-1}``'s, as :func:`_from_joint`): two plane rotations,
+    each keeping its plane's trace."""
+    xx, yy, zz, xy, yz, xz = S
+    cc, ss, cs = c * c, s * s, c * s
+    txx = cc * xx + ss * yy - 2.0 * cs * xy
+    tyy = xx + yy - txx
+    txy = cs * (xx - yy) + (cc - ss) * xy
+    txz, tyz = c * xz - s * yz, s * xz + c * yz
+    if ca is None:
+        return (txx, tyy, zz, txy, tyz, txz)
+    aa, bb, ab = ca * ca, sa * sa, ca * sa
+    vyy = aa * tyy + bb * zz - 2.0 * ab * tyz
+    return (txx, vyy, tyy + zz - vyy, ca * txy - sa * txz, ab * (tyy - zz) + (aa - bb) * tyz,
+            sa * txy + ca * txz)
+
+
+def composite_mass_matrix(dp: DynParams, lk: Links, ch: kinematics.Chain):
     """``M(q)`` as a nested list of scalars (both triangles), armature included.
 
-    Composite rigid bodies (CRBA), accumulated from the tip inward: subtree ``k``
-    (links ``k..n-1``) has mass ``m_k``, first moment ``h_k = sum m_i (c_i - s_k)`` and
-    inertia ``I_k`` about joint ``k``'s axis point ``s_k``; the subtree ``k + 1`` is
-    carried from ``s_{k+1}`` to ``s_k`` (``d = s_{k+1} - s_k``) by the parallel-axis
-    shift ``I += (2 h.d + m |d|^2) E - (h d^T + d h^T) - m d d^T``, ``h += m d``. A unit
-    acceleration of joint ``k`` alone turns the subtree rigidly about axis ``k``, which
-    takes the force ``F_k = z_k x h_k`` and the moment ``N_k = I_k z_k`` about ``s_k``;
-    joint ``j <= k`` carries ``M_jk = z_j . (N_k + (s_k - s_j) x F_k)``.
+    Composite rigid bodies (CRBA), accumulated from the tip inward in joint frames
+    (:class:`Links`): subtree ``k`` (links ``k..n-1``) has mass ``m_k``, first moment
+    ``h_k`` and inertia ``I_k`` about joint ``k``'s origin, in ``J_k``'s coordinates; the
+    subtree ``k + 1`` is turned into ``J_k`` (:func:`_turn_sym`, two plane rotations) and
+    carried to its origin by the parallel-axis shift ``I += m (|p|^2 E - p p^T) + 2 (p . h)
+    E - (p h^T + h p^T)``, ``h += m p``. A unit acceleration of joint ``k`` alone turns the
+    subtree rigidly about axis ``k``, which takes the force ``F_k = e_3 x h_k`` and the
+    moment ``N_k = I_k e_3`` about joint ``k``'s origin; in the world frame (the chain's
+    axes ``z_j`` and points ``s_j``), joint ``j <= k`` carries ``M_jk = z_j . (N_k + (s_k -
+    s_j) x F_k)``. No link's inertia tensor is turned into the world frame.
     """
     n = len(ch.axis)
     z, s = ch.axis, ch.axis_point
     M = [[None] * n for _ in range(n)]
     m_c = h_c = I_c = None
     for k in reversed(range(n)):
-        r = la.sub3(inert.c[k], s[k])
-        mk = inert.mass[k]
+        mk, r = lk.inert.mass[k], lk.inert.com[k]
+        xx, yy, zz, xy, yz, xz = lk.inert.I[k]
         rr = la.dot3(r, r)
-        xx, yy, zz, xy, yz, xz = inert.I[k]
-        # The link about s_k: I_com + m (|r|^2 E - r r^T).
+        # The link about J_k's origin: I_com + m (|r|^2 E - r r^T).
         I = (xx + mk * (rr - r[0] * r[0]), yy + mk * (rr - r[1] * r[1]),
              zz + mk * (rr - r[2] * r[2]), xy - mk * r[0] * r[1], yz - mk * r[1] * r[2],
              xz - mk * r[0] * r[2])
         h = la.scale3(mk, r)
         m = mk
-        if m_c is not None:  # the subtree k + 1, from s_{k+1} to s_k
-            d = la.sub3(s[k + 1], s[k])
-            e = 2.0 * la.dot3(h_c, d) + m_c * la.dot3(d, d)
+        if m_c is not None:  # the subtree k + 1, from J_{k+1} into J_k
+            j = k + 1
+            cj, sj, ca, sa, p = ch.cos[j], ch.sin[j], lk.ca[j], lk.sa[j], lk.p[j]
+            hr = la.materialize(_from_joint(cj, sj, ca, sa, h_c))  # read by all ten below
+            Ir = _turn_sym(cj, sj, ca, sa, I_c)
+            if p is not None:
+                dot = lambda u, v: _add(_add(_mul(u[0], v[0]), _mul(u[1], v[1])),
+                                        _mul(u[2], v[2]))
+                e = _add(_mul(2.0, dot(p, hr)), _mul(m_c, dot(p, p)))
 
-            def hd(a, b, h_c=h_c, d=d, m_c=m_c):
-                return h_c[a] * d[b] + d[a] * h_c[b] + m_c * d[a] * d[b]
+                def sh(a, b, hr=hr, p=p, m_c=m_c):
+                    return _add(_add(_mul(p[a], hr[b]), _mul(hr[a], p[b])),
+                                _mul(m_c, _mul(p[a], p[b])))
 
-            I = tuple(x + y for x, y in zip(I, (
-                I_c[0] + e - hd(0, 0), I_c[1] + e - hd(1, 1), I_c[2] + e - hd(2, 2),
-                I_c[3] - hd(0, 1), I_c[4] - hd(1, 2), I_c[5] - hd(0, 2)), strict=True))
-            h = la.add3(h, la.add3(h_c, la.scale3(m_c, d)))
+                Ir = tuple(_sub(_add(x, e) if i < 3 else x, sh(a, b)) for i, (x, (a, b)) in
+                           enumerate(zip(Ir, ((0, 0), (1, 1), (2, 2), (0, 1), (1, 2), (0, 2)),
+                                         strict=True)))
+                hr = _add3(hr, _scale3(m_c, p))
+            I = tuple(x + y for x, y in zip(I, Ir, strict=True))
+            h = la.add3(h, hr)
             m = m + m_c
         m_c, h_c, I_c = la.materialize((m, h, I))  # the next subtree reads them
-        F = la.cross3(z[k], h_c)
-        N = la.sym_mv3(I_c, z[k])
+        # Joint frame k's axes in the world: modified DH, link frame k; standard DH, frame
+        # k - 1 turned by theta_k.
+        if _standard(lk):
+            X, Y, Zk = ch.R[k - 1] if k else lk.base_R
+            c, s_ = ch.cos[k], ch.sin[k]
+            X, Y = la.add3(la.scale3(c, X), la.scale3(s_, Y)), la.sub3(la.scale3(c, Y),
+                                                                        la.scale3(s_, X))
+        else:
+            X, Y, Zk = ch.R[k]
+        # F_k = e3 x h_k and N_k = I_k e3, in the world frame.
+        F = la.sub3(la.scale3(h_c[0], Y), la.scale3(h_c[1], X))
+        N = la.add3(la.add3(la.scale3(I_c[5], X), la.scale3(I_c[4], Y)), la.scale3(I_c[2], Zk))
         F, N = la.materialize((F, N))  # read by every entry of column k
         for j in range(k + 1):
             moment = N if j == k else la.add3(N, la.cross3(la.sub3(s[k], s[j]), F))
@@ -475,10 +514,16 @@ def composite_mass_matrix(dp: DynParams, ch: kinematics.Chain, inert: Inertials)
     return M
 
 
+def _standard(lk: Links) -> bool:
+    """Whether ``lk`` is of a standard-DH chain (whose first joint frame sits at the base's
+    origin: no offset)."""
+    return lk.p[0] is None
+
+
 def mass_matrix(robot: Robot, q):
     """Joint-space inertia ``M(q)`` ``(n, n)`` kg m^2, armature included."""
-    ch, dp, inert = _setup(robot, q)
-    M = la.materialize(composite_mass_matrix(dp, ch, inert))
+    ch, dp, lk = _links(robot, q)
+    M = la.materialize(composite_mass_matrix(dp, lk, ch))
     return jnp.stack([jnp.stack(row) for row in M])
 
 
@@ -513,7 +558,7 @@ def forward_dynamics_terms(dp: DynParams, lk: Links, ch, qd, tau):
     """``M^{-1} (tau - C qd - G)`` as ``n`` scalars (friction not included), by an
     unrolled Cholesky solve: :func:`bias_terms`, then :func:`mass_solve`."""
     h = bias_terms(dp, lk, ch, qd)
-    return mass_solve(dp, ch, [tau[i] - h[i] for i in range(len(h))])
+    return mass_solve(dp, lk, ch, [tau[i] - h[i] for i in range(len(h))])
 
 
 def bias_terms(dp: DynParams, lk: Links, ch, qd):
@@ -521,11 +566,10 @@ def bias_terms(dp: DynParams, lk: Links, ch, qd):
     return newton_euler(lk, ch.cos, ch.sin, qd, qd, [None] * len(qd), dp.gravity)
 
 
-def mass_solve(dp: DynParams, ch, rhs):
-    """``M(q)^{-1} rhs`` as ``n`` scalars: the world-frame inertials at the frames ``ch``,
-    the composite-rigid-body mass matrix and an unrolled Cholesky solve."""
-    M = composite_mass_matrix(dp, ch, inertials(dp, ch))
-    return la.cho_solve_list(la.cholesky(M), list(rhs))
+def mass_solve(dp: DynParams, lk: Links, ch, rhs):
+    """``M(q)^{-1} rhs`` as ``n`` scalars: the composite-rigid-body mass matrix and an
+    unrolled Cholesky solve."""
+    return la.cho_solve_list(la.cholesky(composite_mass_matrix(dp, lk, ch)), list(rhs))
 
 
 def coriolis_matrix(robot: Robot, q, qd):
@@ -547,9 +591,8 @@ def coriolis_times(robot: Robot, q, qd, v):
 def plant_terms(robot: Robot, q, qd):
     """``(M(q) (n, n), C(q, qd) qd + G(q) (n,))`` from one set of frames: what a
     forward-dynamics step needs."""
-    ch, dp, inert = _setup(robot, q)
-    M = la.materialize(composite_mass_matrix(dp, ch, inert))
-    lk = robot_links(robot, dp=dp)
+    ch, dp, lk = _links(robot, q)
+    M = la.materialize(composite_mass_matrix(dp, lk, ch))
     qd = la.entries(qd)
     return jnp.stack([jnp.stack(row) for row in M]), _vector(bias_terms(dp, lk, ch, qd))
 

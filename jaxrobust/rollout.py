@@ -369,8 +369,8 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
         disturbance, with what the (29) check reuses: its frames, friction and ``xi_d(t)``.
         Two small calls (:func:`jaxrobust._linalg.small_call`), as the law is: the
         right-hand side ``tau - xi_d - F - C qd - G`` (Newton-Euler in joint frames), then
-        ``M^{-1}`` of it (the world-frame inertials and the mass matrix) and ``then`` (the RK4 stage's update, in the same call: outside a call each of its
-        values was a kernel of its own, 28 per stage)."""
+        ``M^{-1}`` of it (the mass matrix) and ``then`` (the RK4 stage's update, in the same
+        call: outside a call each of its values was a kernel of its own, 28 per stage)."""
         # Under cfg.checkpoint (reverse mode) the backward pass of each recomputes it inside
         # the call that transposes it: the stage's rematerialisation reads nothing else of
         # them, so a call of their residuals alone would compile as one kernel per fused loop
@@ -382,7 +382,8 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
         ch = c.chain if (shared and c is not None) else None
         rhs, parts = la.small_call(lambda: _plant_rhs(t, q, qd, tau, ch), reverse=cfg.checkpoint,
                                    name="plant_rhs")
-        out = la.small_call(lambda: then(dynamics.mass_solve(pdyn, parts[0], rhs)),
+        out = la.small_call(lambda: then(dynamics.mass_solve(pdyn, plant_links(), parts[0],
+                                                            rhs)),
                             reverse=cfg.checkpoint, name="mass_solve")
         return out, parts
 
