@@ -6,9 +6,12 @@ For the PUMA paper scenario, float64, each piece is compiled as
 device, timed with ``block_until_ready`` (best of 5), and its *arithmetic* counted
 from the optimised HLO: the elementwise and reduction instructions inside the
 fused computations (add, multiply, divide, sine, select, compare, ...), i.e. what
-one element of the batch executes, duplication by XLA's fusion included. The Monte
+one element of the batch executes (scalar instructions, which run once per call, left
+out), duplication by XLA's fusion included. The Monte
 Carlo program itself is compiled too, and the body of its RK4 stage loop counted,
-so ops per sample-step = 4 x stage + once-per-step work.
+so ops per sample-step = 4 x stage + once-per-step work (the stage-1 checks, the metrics;
+the trace-point branches counted as if taken every step; the health check at trace points,
+outside the step loop, not counted).
 
     python benchmarks/pieces.py [--batch 1024]
 
@@ -51,38 +54,43 @@ def computations(hlo: str) -> dict:
 
 
 def arith(lines) -> int:
+    """Arithmetic instructions on batch vectors: a scalar one (``f64[]``: the nominal
+    model's parameters, shared by the batch, prepared inside a region) runs once per
+    call, not once per sample, and is not counted."""
     n = 0
     for line in lines:
-        m = re.search(r"= \S+ ([a-z][\w-]*)\(", line)
-        if m and m.group(1) in ARITH:
+        m = re.search(r"= (\S+) ([a-z][\w-]*)\(", line)
+        if m and m.group(2) in ARITH and not re.match(r"\w+\[\]", m.group(1)):
             n += 1
     return n
 
 
-def called(comps, name, seen=None):
-    """Every computation reachable from ``name`` (fusions, branches, loop bodies)."""
+def called(comps, name, seen=None, branches=True):
+    """Every computation reachable from ``name`` (fusions, loop bodies, and the branches of
+    conditionals unless ``branches`` is false)."""
     seen = set() if seen is None else seen
+    keys = "calls|body|condition|to_apply" + ("|true_computation|false_computation"
+                                              if branches else "")
     for line in comps.get(name, []):
-        for m in re.finditer(r"(?:calls|body|condition|to_apply|true_computation|"
-                             r"false_computation)=%?([\w.\-]+)", line):
+        for m in re.finditer(rf"(?:{keys})=%?([\w.\-]+)", line):
             if m.group(1) not in seen:
                 seen.add(m.group(1))
-                called(comps, m.group(1), seen)
-        b = re.search(r"branch_computations=\{([^}]*)\}", line)
+                called(comps, m.group(1), seen, branches)
+        b = re.search(r"branch_computations=\{([^}]*)\}", line) if branches else None
         if b:
             for c in b.group(1).split(","):
                 c = c.strip().lstrip("%")
                 if c not in seen:
                     seen.add(c)
-                    called(comps, c, seen)
+                    called(comps, c, seen, branches)
     return seen
 
 
-def fused_ops(comps, roots) -> tuple[int, int]:
+def fused_ops(comps, roots, branches=True) -> tuple[int, int]:
     """(arithmetic instructions, fusions) in the fused computations under ``roots``."""
     names = set()
     for r in roots:
-        names |= called(comps, r) | {r}
+        names |= called(comps, r, branches=branches) | {r}
     fused = [c for c in names if c.startswith("fused")]
     return sum(arith(comps[c]) for c in fused), len(fused)
 
@@ -190,11 +198,13 @@ def main():
             del body_lines
     mc = {}
     if stage:
-        s_ops, s_f = fused_ops(comps, [stage])
+        # The stage-1 checks are a branch of the stage loop (taken at its first stage only):
+        # the stage is counted without them, the step with them once.
+        s_ops, s_f = fused_ops(comps, [stage], branches=False)
         mc = dict(stage_ops=s_ops, stage_fusions=s_f)
         if step:
             t_ops, t_f = fused_ops(comps, [step])
-            mc.update(step_ops_total=t_ops - s_ops + 4 * s_ops, step_fusions=t_f)
+            mc.update(step_ops_total=t_ops + 3 * s_ops, step_fusions=t_f)
     report = dict(batch=B, xla_flags=os.environ.get("XLA_FLAGS"), pieces=rows, mc_program=mc)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(report, indent=2))

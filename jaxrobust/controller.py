@@ -204,12 +204,15 @@ class Prepared(NamedTuple):
 
     kin: kinematics.KinParams
     dyn: dynamics.DynParams
-    links: dynamics.Links
+    links: dynamics.Links | None  # None where only the kinematics are needed
 
 
-def prepare(model: Robot) -> Prepared:
+def prepare(model: Robot, links: bool = True) -> Prepared:
+    """The model's :class:`Prepared` parameters; ``links=False`` leaves out the joint-frame
+    :class:`~jaxrobust.dynamics.Links` (their ~500 operations traced for nothing where only
+    the kinematics are read)."""
     kin, dyn = kinematics.kin_params(model), dynamics.dyn_params(model)
-    return Prepared(kin, dyn, dynamics.robot_links(model, kin, dyn))
+    return Prepared(kin, dyn, dynamics.robot_links(model, kin, dyn) if links else None)
 
 
 

@@ -112,10 +112,9 @@ def joint_inertials(kp: kinematics.KinParams, convention: str, dp: DynParams) ->
     # Standard DH: link i's data are given in frame i = J_i Tz(d_i) Tx(a_i) Rx(alpha_i).
     com, inertia = [], []
     for i in range(len(dp.mass)):
-        ca, sa = kp.ca[i], kp.sa[i]
-        Rx = ((1.0, 0.0, 0.0), (0.0, ca, sa), (0.0, -sa, ca))  # columns of Rx(alpha_i)
-        com.append(la.add3((kp.a[i], 0.0, kp.d[i]), la.rotate3(Rx, dp.com[i])))
-        inertia.append(la.congruence3(Rx, dp.inertia[i]))
+        ca, sa, c = kp.ca[i], kp.sa[i], dp.com[i]
+        com.append((kp.a[i] + c[0], ca * c[1] - sa * c[2], kp.d[i] + sa * c[1] + ca * c[2]))
+        inertia.append(_turn_sym_x(ca, sa, dp.inertia[i]))
     return JointInertials(list(dp.mass), com, inertia)
 
 
@@ -436,12 +435,17 @@ def _turn_sym(c, s, ca, sa, S):
     tyy = xx + yy - txx
     txy = cs * (xx - yy) + (cc - ss) * xy
     txz, tyz = c * xz - s * yz, s * xz + c * yz
-    if ca is None:
-        return (txx, tyy, zz, txy, tyz, txz)
+    T = (txx, tyy, zz, txy, tyz, txz)
+    return T if ca is None else _turn_sym_x(ca, sa, T)
+
+
+def _turn_sym_x(ca, sa, S):
+    """``Rx(alpha) S Rx(alpha)^T`` of a symmetric ``S = (xx, yy, zz, xy, yz, xz)``."""
+    xx, yy, zz, xy, yz, xz = S
     aa, bb, ab = ca * ca, sa * sa, ca * sa
-    vyy = aa * tyy + bb * zz - 2.0 * ab * tyz
-    return (txx, vyy, tyy + zz - vyy, ca * txy - sa * txz, ab * (tyy - zz) + (aa - bb) * tyz,
-            sa * txy + ca * txz)
+    vyy = aa * yy + bb * zz - 2.0 * ab * yz
+    return (xx, vyy, yy + zz - vyy, ca * xy - sa * xz, ab * (yy - zz) + (aa - bb) * yz,
+            sa * xy + ca * xz)
 
 
 def composite_mass_matrix(dp: DynParams, lk: Links, ch: kinematics.Chain):

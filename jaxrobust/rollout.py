@@ -357,8 +357,8 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
         # its kinematic half (in the tuner's forward-mode gradient program 14.9 s of LLVM's
         # 34.0 s; as task_terms and solved 6.1 s of 29.1 s, the build 41-45 s -> 35 s,
         # session 24).
-        k = la.small_call(lambda: ctl.task_terms(model, ctl.prepare(model), gains, ctrl, traj,
-                                                 t, q, qd, phi_d, e_ref, obstacles),
+        k = la.small_call(lambda: ctl.task_terms(model, ctl.prepare(model, links=False), gains,
+                                                 ctrl, traj, t, q, qd, phi_d, e_ref, obstacles),
                           name="task_terms")
         mo = la.small_call(lambda: ctl.solved(ctrl, k), name="solved")
         return ctl.joined(mo, la.small_call(lambda: ctl.effort(ctl.prepare(model), gains, ctrl,
@@ -425,7 +425,8 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
                        la.safe_norm_seq(z), la.safe_norm_seq(e_N), ratio, V)
 
     def _lyapunov(c: ctl.Law):
-        return ctl.lyapunov_terms(ctrl, ctl.prepare(model).dyn, c.chain, c.r_q, c.e_p, c.e_phi)
+        return ctl.lyapunov_terms(ctrl, ctl.prepare(model, links=False).dyn, c.chain, c.r_q,
+                                  c.e_p, c.e_phi)
 
     nodes = jnp.asarray(RK4_NODES, dtype)
     weights = jnp.asarray(RK4_WEIGHTS, dtype)
