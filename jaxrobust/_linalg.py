@@ -813,12 +813,6 @@ def gram_lower(cols):
             for a in range(m)]
 
 
-def full_from_lower(A):
-    """Both triangles of a symmetric matrix given by its lower triangle (nested list)."""
-    n = len(A)
-    return [[A[i][j] if j <= i else A[j][i] for j in range(n)] for i in range(n)]
-
-
 def times_columns(cols, x):
     """``J x`` (``m`` scalars) for ``J`` as ``n`` columns (``m``-tuples) and ``x`` ``n`` scalars."""
     m = len(cols[0])

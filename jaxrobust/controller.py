@@ -500,8 +500,8 @@ def reference(model: Robot, gains: Gains, cfg: ControllerConfig, traj, q, phi_d,
     """
     q = la.entries(q)
     (cols, v), (_, e_p, e_phi, _) = _kinematic_terms(
-        model, prepare(model), gains, cfg, traj, q, la.entries(phi_d), t, la.entries(e_ref),
-        obstacles)
+        model, prepare(model, links=False), gains, cfg, traj, q, la.entries(phi_d), t,
+        la.entries(e_ref), obstacles)
     g = _auxiliary(model, gains, cfg, q, obstacles)
     _, _, qd_r = _reference_velocity(cfg, cols, v, g)
     J = jnp.stack([jnp.stack([c[a] for c in cols]) for a in range(cfg.m)])

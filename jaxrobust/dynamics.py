@@ -276,7 +276,7 @@ def newton_euler(lk: Links, cos, sin, x, y, ydd, gravity):
         wy = wx if same else (uy[0], uy[1], _add(uy[2], y[i]))
         wd = _add3(ud, _add3(spin, (None, None, ydd[i])))
         # The recursion's state feeds every later link: computed once.
-        wx, wy, wd, a = (tuple(_materialize_entries(v)) for v in (wx, wy, wd, a))
+        wx, wy, wd, a = (_materialize_entries(v) for v in (wx, wy, wd, a))
         if same:
             wy = wx
         # A point r of this link accelerates at a + A r: A = [wd]x + Sym[wx (wy . ) - (wx . wy)]
@@ -289,8 +289,8 @@ def newton_euler(lk: Links, cos, sin, x, y, ydd, gravity):
         Iw = lambda v, Ii=Ii: _sym_mv3(Ii, v)
         gyro = _sym_product(lambda u, v, Iw=Iw: _cross3(u, Iw(v)), wx, wy, same)
         # The link's force and moment, read by both halves of the inward pass: computed once.
-        F, N = (tuple(_materialize_entries(v)) for v in (_scale3(lk.inert.mass[i], ac),
-                                                          _add3(Iw(wd), gyro)))
+        F, N = (_materialize_entries(v) for v in (_scale3(lk.inert.mass[i], ac),
+                                                   _add3(Iw(wd), gyro)))
         forces.append(F)
         moments.append(N)
     tau = [None] * n
@@ -304,9 +304,8 @@ def newton_euler(lk: Links, cos, sin, x, y, ydd, gravity):
             Rn = _from_joint(cos[j], sin[j], lk.ca[j], lk.sa[j], n_next)
             f_i = _add3(f_i, Rf)
             n_i = _add3(_add3(n_i, Rn), _cross3(lk.p[j], Rf) if lk.p[j] is not None else none3)
-        f_i, n_i = (tuple(_materialize_entries(v)) for v in (f_i, n_i))
-        zero = jnp.zeros_like(x[0])
-        tau[i] = zero if n_i[2] is None else n_i[2]
+        f_i, n_i = (_materialize_entries(v) for v in (f_i, n_i))
+        tau[i] = jnp.zeros_like(x[0]) if n_i[2] is None else n_i[2]
         f_next, n_next = f_i, n_i
     return tau
 
@@ -331,15 +330,14 @@ def _matvec3(A, r):
 
 
 def _materialize_matrix(A):
-    return tuple(tuple(_materialize_entries(row)) for row in A)
+    return tuple(_materialize_entries(row) for row in A)
 
 
 def _materialize_entries(v):
     """:func:`jaxrobust._linalg.materialize` of a 3-tuple's computed entries (structural
     zeros stay None)."""
-    vals = la.materialize([x for x in v if x is not None])
-    it = iter(vals)
-    return [None if x is None else next(it) for x in v]
+    vals = iter(la.materialize([x for x in v if x is not None]))
+    return tuple(None if x is None else next(vals) for x in v)
 
 
 def _setup(robot: Robot, q):
