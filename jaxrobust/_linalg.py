@@ -576,6 +576,7 @@ def _sincos_poly(x):
     w = 1.0 - hz
     c = w + (((1.0 - w) - hz) + (z * z) * _horner(_COS, z))
     quad = k - 4.0 * jnp.floor(0.25 * k)  # k mod 4, in floating point (no overflow)
+    s, c, quad = materialize((s, c, quad))  # read by both selects below: computed once
     sin = jnp.where(quad == 0, s, jnp.where(quad == 1, c, jnp.where(quad == 2, -s, -c)))
     cos = jnp.where(quad == 0, c, jnp.where(quad == 1, -s, jnp.where(quad == 2, -c, s)))
     return cos, sin
