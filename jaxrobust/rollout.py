@@ -276,8 +276,8 @@ class _Stage1(NamedTuple):
 
 class State(NamedTuple):
     """The closed loop's carry: plant joints, desired orientation, the sign reference of
-    the error quaternion, metric accumulators, status, and the stage-1 law of the step
-    at each trace point (``row``)."""
+    the error quaternion, metric accumulators, status, the stage-1 law of the step
+    at each trace point (``row``) and the disturbance's sines at the step's time."""
 
     q: list
     qd: list
@@ -288,6 +288,7 @@ class State(NamedTuple):
     t_fail: jax.Array
     first: tuple
     row: dict
+    sines: list  # the disturbance terms' (cos, sin) of their angle at the step's t
 
 
 def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Disturbance,
@@ -338,12 +339,28 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
         ``cfg.no_gradient``."""
         return jax.lax.stop_gradient(tree) if part in cfg.no_gradient else tree
 
-    def xi_at(t):  # the disturbance xi_d(t), n scalars
+    # The disturbance at a stage's time t + h (h = 0, dt/2, dt/2, dt) from its terms' sines at
+    # the step's t by angle addition, sin(a + f h) = sin a cos f h + cos a sin f h: one sine
+    # and cosine per term and step instead of a sine per stage. The step's (cos a, sin a) are
+    # carried (State.sines: the previous step's judge computes them at its t + dt, inside its
+    # call; as a call of their own in the step, XLA:CPU aborted compiling a reverse-mode
+    # program), each sample's cos f h, sin f h for h = dt/2 and dt prepared before the loops.
+    turns = [[(la.sincos(0.5 * dt * f), la.sincos(dt * f)) for f in f_j] for _, f_j, _, _ in dist]
+
+    def sines_at(t):  # (cos, sin) of each term's angle f t + p
+        return [[la.sincos(f * t + p) for f, p in zip(f_j, p_j, strict=True)]
+                for _, f_j, p_j, _ in dist]
+
+    def xi_at(h, sines):  # xi_d(t + h), n scalars, from sines_at(t) (h: 0, dt / 2 or dt)
         out = []
-        for a_j, f_j, p_j, b_j in dist:
+        for (a_j, _, _, b_j), sines_j, turns_j in zip(dist, sines, turns, strict=True):
             s = b_j
-            for a, f, p in zip(a_j, f_j, p_j, strict=True):
-                s = s + a * la.sincos(f * t + p)[1]  # vectorised sine (la.sincos)
+            for a, (c0, s0), ((c_half, s_half), (c_dt, s_dt)) in zip(a_j, sines_j, turns_j,
+                                                                    strict=True):
+                # At h = 0 (stage 1), sin a x 1 + cos a x 0: sin a itself.
+                c_h = jnp.where(h == 0, 1.0, jnp.where(h == dt, c_dt, c_half))
+                s_h = jnp.where(h == 0, 0.0, jnp.where(h == dt, s_dt, s_half))
+                s = s + a * (s0 * c_h + c0 * s_h)
             out.append(s)
         return out
 
@@ -364,9 +381,10 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
         return ctl.joined(mo, la.small_call(lambda: ctl.effort(ctl.prepare(model), gains, ctrl,
                                                                mo, qd), name="effort"))
 
-    def plant_at(t, q, qd, tau, c, then):
+    def plant_at(xi_d, q, qd, tau, c, then):
         """``then(qdd)`` of the true plant's ``qdd`` under ``tau`` (n scalars) and the
-        disturbance, with what the (29) check reuses: its frames, friction and ``xi_d(t)``.
+        disturbance ``xi_d()`` (n scalars, evaluated inside the call), with what the (29)
+        check reuses: its frames, friction and the disturbance.
         Two small calls (:func:`jaxrobust._linalg.small_call`), as the law is: the
         right-hand side ``tau - xi_d - F - C qd - G`` (Newton-Euler in joint frames), then
         ``M^{-1}`` of it (the mass matrix) and ``then`` (the RK4 stage's update, in the same
@@ -380,17 +398,17 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
         # function for LLVM (16.1 s of 51.2 s; now 4.9 of 35.2 s, the build 83-93 s -> 66-74 s,
         # session 23).
         ch = c.chain if (shared and c is not None) else None
-        rhs, parts = la.small_call(lambda: _plant_rhs(t, q, qd, tau, ch), reverse=cfg.checkpoint,
-                                   name="plant_rhs")
+        rhs, parts = la.small_call(lambda: _plant_rhs(xi_d, q, qd, tau, ch),
+                                   reverse=cfg.checkpoint, name="plant_rhs")
         out = la.small_call(lambda: then(dynamics.mass_solve(pdyn, plant_links(), parts[0],
                                                             rhs)),
                             reverse=cfg.checkpoint, name="mass_solve")
         return out, parts
 
-    def _plant_rhs(t, q, qd, tau, ch):
+    def _plant_rhs(xi_d, q, qd, tau, ch):
         ch = kinematics.chain(plant, q) if ch is None else ch
         F = dynamics.friction_terms(pdyn, qd)
-        xi = xi_at(t)
+        xi = xi_d()
         if cfg.saturate:
             tau_max = limits()[0]
             tau = [jnp.clip(x, -u, u) for x, u in zip(tau, tau_max, strict=True)]
@@ -431,7 +449,7 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
     nodes = jnp.asarray(RK4_NODES, dtype)
     weights = jnp.asarray(RK4_WEIGHTS, dtype)
 
-    def rk4(t, x, e_ref, meas, s1_init, first_step):
+    def rk4(t, x, e_ref, meas, sines, s1_init, first_step):
         """One classical RK4 step from ``x = (q, qd, phi_d)`` at ``t``: its ``k_sum``
         (``rk4_end`` makes the new state of it) and the law's stage-1 summary. The four
         stages run as a loop over the tableau, so the program holds one copy of the law and
@@ -444,6 +462,7 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
             x_i, k_sum, tau_held, s1 = carry
             q_i, qd_i, phi_i = x_i
             t_i = t + nodes[i] * dt
+            xi_i = lambda: xi_at(nodes[i] * dt, sines)
             # The tableau's coefficients and omega_d(t_i) are shared by the batch: outside.
             h_next, w_i = nodes[jnp.minimum(i + 1, 3)] * dt, weights[i]
             omega_i = traj.angular_velocity(t_i)
@@ -455,21 +474,21 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
             if cfg.control == "zoh":
                 def first_stage(_):
                     c = law_at(t_i, q_i, qd_i, phi_i, e_ref, meas)
-                    xk, parts = plant_at(t_i, q_i, qd_i, c.tau, c, advance)
+                    xk, parts = plant_at(xi_i, q_i, qd_i, c.tau, c, advance)
                     mqd = qd_i if meas_qd is None else [a + b for a, b in
                                                         zip(qd_i, meas_qd, strict=True)]
                     return list(c.tau), xk, la.small_call(
                         lambda: stage1(c, qd_i, parts, mqd, first_step), name="stage1")
 
                 def later_stage(_):
-                    xk, _ = plant_at(t_i, q_i, qd_i, tau_held, None, advance)
+                    xk, _ = plant_at(xi_i, q_i, qd_i, tau_held, None, advance)
                     return tau_held, xk, s1
 
                 tau_held, (x_next, k_sum), s1 = jax.lax.cond(i == 0, first_stage, later_stage,
                                                              None)
             else:
                 c = law_at(t_i, q_i, qd_i, phi_i, e_ref, meas)
-                (x_next, k_sum), parts = plant_at(t_i, q_i, qd_i, c.tau, c, advance)
+                (x_next, k_sum), parts = plant_at(xi_i, q_i, qd_i, c.tau, c, advance)
                 mqd = qd_i if meas_qd is None else [a + b for a, b in
                                                     zip(qd_i, meas_qd, strict=True)]
                 s1 = jax.lax.cond(
@@ -516,7 +535,8 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
         else:
             meas = None
         x = (state.q, state.qd, state.phi_d)
-        k_sum, c1 = rk4(t, x, state.e_ref, meas, s1_zero, None if noise is not None else k == 0)
+        k_sum, c1 = rk4(t, x, state.e_ref, meas, state.sines, s1_zero,
+                        None if noise is not None else k == 0)
         return la.small_call(lambda: _judge(state, k, t, x, rk4_end(x, k_sum), c1),
                              name="judge"), None
 
@@ -621,7 +641,9 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
         if noise is None:  # the control at t = 0 (z0, V0, phi0), from the first step
             first = jax.tree_util.tree_map(lambda a, b: jnp.where(k == 0, a, b),
                                            (c1.z_n, c1.e_phi, c1.V), first)
-        return State(*x_out, e_ref_out, new_acc, new_status, t_fail, first, row)
+        # The next step's disturbance terms, at its t = (k + 1) dt.
+        sines = sines_at((k + 1).astype(dtype) * dt)
+        return State(*x_out, e_ref_out, new_acc, new_status, t_fail, first, row, sines)
 
     def health(q):
         """``(sigma_min(J), sqrt(det(J J^T)))`` of the plant's task Jacobian at ``q``."""
@@ -676,7 +698,8 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
         if cfg.traces == "full":
             row0.update(q=jnp.zeros(n, dtype) + anchor, qd=jnp.zeros(n, dtype) + anchor, V=zero)
     state0 = State(q0, qd0, phi0, e_ref0, acc0, anchor.astype(jnp.int32),
-                   jnp.asarray(jnp.inf, dtype) + anchor, first0, row0)
+                   jnp.asarray(jnp.inf, dtype) + anchor, first0, row0,
+                   jax.tree_util.tree_map(lambda a: a + anchor, sines_at(zero)))
     state, (rows, sig, manip) = jax.lax.scan(outer, state0, jnp.arange(cfg.n_trace))
     acc = state.acc
     if noise is None:
