@@ -16,6 +16,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from jaxrobust.xla_setup import DEFAULT_CHUNK
+
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message):  # argparse already exits 2; keep its format short
@@ -64,9 +66,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--samples", type=int, default=256)
     s.add_argument("--uncertainty", type=float, default=0.2)
     s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--chunk", type=int, default=2048,
+    s.add_argument("--chunk", type=int, default=DEFAULT_CHUNK,
                    help="largest number of samples per compiled batch, split over the "
-                        "devices (default 2048)")
+                        f"devices (default {DEFAULT_CHUNK})")
     s.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
     s.add_argument("--spec-p", type=float, default=1e-3,
                    help="spec: ||e_p|| after T_s below this (m) for the success probability")
@@ -108,8 +110,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--samples", type=int, default=256)
     s.add_argument("--uncertainty", type=float, default=0.2)
     s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--chunk", type=int, default=2048,
-                   help="largest number of samples per compiled batch (default 2048)")
+    s.add_argument("--chunk", type=int, default=DEFAULT_CHUNK,
+                   help=f"largest number of samples per compiled batch (default {DEFAULT_CHUNK})")
     s.add_argument("--resume", action="store_true",
                    help="continue an interrupted comparison in --out")
     s.add_argument("--spec-p", type=float, default=1e-3,

@@ -28,6 +28,7 @@ from jaxrobust import rollout as ro
 from jaxrobust import scenario as S
 from jaxrobust.config import ConfigError
 from jaxrobust.controller import LAWS
+from jaxrobust.xla_setup import DEFAULT_CHUNK
 
 
 @dataclass(frozen=True)
@@ -59,7 +60,7 @@ def check_laws(laws) -> tuple[str, ...]:
 
 
 def run(scn: S.Scenario, spec: perturb.Spec, laws, n_samples: int, seed: int, out, *,
-        chunk: int = 2048, spec_p: float = 1e-3, resume: bool = False,
+        chunk: int = DEFAULT_CHUNK, spec_p: float = 1e-3, resume: bool = False,
         progress: bool = True) -> dict[str, Entry]:
     """One Monte Carlo of ``n_samples`` per law into ``out/<law>/`` (a run folder each,
     :func:`jaxrobust.montecarlo.run`), on identical samples; ``{law: Entry}`` in the

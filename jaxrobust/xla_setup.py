@@ -25,6 +25,15 @@ from __future__ import annotations
 
 import os
 
+# The commands' --chunk: the largest number of samples per compiled batch, split over the
+# devices (jaxrobust.montecarlo.run makes its chunks equal, at most this). On two devices
+# that is at most 768 samples per device. Measured on the batch program, two devices, the
+# sizes compiled in one process and run in turn (three such runs): 694 samples per device
+# ran 4-23 % faster per sample-step than 1024 (1032 padded), 350-700 within the noise of
+# each other; past ~700 the cost per sample grows (the cache, most likely: a small call
+# holds hundreds of batch vectors). benchmarks/RESULTS.md, session 27.
+DEFAULT_CHUNK = 1536
+
 
 def cores() -> int:
     """Cores available to this process (its CPU affinity where the OS reports it)."""
