@@ -351,15 +351,15 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
         return [[la.sincos(f * t + p) for f, p in zip(f_j, p_j, strict=True)]
                 for _, f_j, p_j, _ in dist]
 
-    def xi_at(h, sines):  # xi_d(t + h), n scalars, from sines_at(t) (h: 0, dt / 2 or dt)
+    def xi_at(i, sines):  # xi_d at RK4 stage i of the step whose sines_at(t) are ``sines``
         out = []
         for (a_j, _, _, b_j), sines_j, turns_j in zip(dist, sines, turns, strict=True):
             s = b_j
             for a, (c0, s0), ((c_half, s_half), (c_dt, s_dt)) in zip(a_j, sines_j, turns_j,
                                                                     strict=True):
-                # At h = 0 (stage 1), sin a x 1 + cos a x 0: sin a itself.
-                c_h = jnp.where(h == 0, 1.0, jnp.where(h == dt, c_dt, c_half))
-                s_h = jnp.where(h == 0, 0.0, jnp.where(h == dt, s_dt, s_half))
+                # Stage 1 (h = 0): sin a x 1 + cos a x 0, sin a itself; stage 4: h = dt.
+                c_h = jnp.where(i == 0, 1.0, jnp.where(i == 3, c_dt, c_half))
+                s_h = jnp.where(i == 0, 0.0, jnp.where(i == 3, s_dt, s_half))
                 s = s + a * (s0 * c_h + c0 * s_h)
             out.append(s)
         return out
@@ -462,7 +462,7 @@ def rollout(plant: Robot, model: Robot, gains: ctl.Gains, traj, disturbance: Dis
             x_i, k_sum, tau_held, s1 = carry
             q_i, qd_i, phi_i = x_i
             t_i = t + nodes[i] * dt
-            xi_i = lambda: xi_at(nodes[i] * dt, sines)
+            xi_i = lambda: xi_at(i, sines)
             # The tableau's coefficients and omega_d(t_i) are shared by the batch: outside.
             h_next, w_i = nodes[jnp.minimum(i + 1, 3)] * dt, weights[i]
             omega_i = traj.angular_velocity(t_i)

@@ -28,10 +28,10 @@ import os
 # The commands' --chunk: the largest number of samples per compiled batch, split over the
 # devices (jaxrobust.montecarlo.run makes its chunks equal, at most this). On two devices
 # that is at most 768 samples per device. Measured on the batch program, two devices, the
-# sizes compiled in one process and run in turn (three such runs): 694 samples per device
-# ran 4-23 % faster per sample-step than 1024 (1032 padded), 350-700 within the noise of
-# each other; past ~700 the cost per sample grows (the cache, most likely: a small call
-# holds hundreds of batch vectors). benchmarks/RESULTS.md, session 27.
+# sizes compiled in one process and run in turn (five comparisons): 512-694 samples per
+# device ran 4-23 % faster per sample-step than 1024 (1032 padded), 350-700 within the
+# noise of each other; past ~700 the cost per sample grows (the cache, most likely: a small
+# call holds hundreds of batch vectors). benchmarks/RESULTS.md, session 27.
 DEFAULT_CHUNK = 1536
 
 
