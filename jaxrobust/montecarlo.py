@@ -61,7 +61,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxrobust import _linalg as la
-from jaxrobust import distributed, io, kinematics, perturb, uub
+from jaxrobust import distributed, io, kinematics, perturb, program_cache, uub
 from jaxrobust import rollout as ro
 from jaxrobust import scenario as S
 from jaxrobust.config import ConfigError
@@ -192,8 +192,9 @@ def _variates_program(spec: perturb.Spec, model, n_dist: int, dtype, device):
                                                                      dtype),
                              in_axes=(0, None, None)))
         idx = jax.device_put(np.zeros(VARIATE_BLOCK, np.int32), device)
-        _COMPILED[key] = f.lower(idx, perturb.seed_key(0), model).compile(
-            compiler_options=FAST_COMPILE)
+        _COMPILED[key] = program_cache.compiled(
+            "montecarlo-variates", key, f, (idx, perturb.seed_key(0), model), [device],
+            FAST_COMPILE)
     return _COMPILED[key]
 
 
@@ -339,14 +340,21 @@ def compiled_programs(scn, spec, chunk, devices, arrays) -> Programs:
         return _COMPILED[key]
     v = variates_shapes(scn, spec, chunk)
     f, sharding = batch_function(scn, spec, devices)
-    lowered = f.lower(v, arrays)
+    kept = program_cache.entry("montecarlo-rollouts", key, (v, arrays), devices)
+    rollouts = program_cache.load(kept, devices)  # a rerun's, traced and compiled before
     with ThreadPoolExecutor(1) as pool:
-        rollouts = pool.submit(lowered.compile)
+        pending = None
+        if rollouts is None:
+            lowered = f.lower(v, arrays)
+            pending = pool.submit(lambda: program_cache.store(kept, lowered.compile()))
         g, _ = mass_function(scn, spec, devices)
-        mass = g.lower(v, mass_arrays(arrays, 0)).compile(compiler_options=FAST_COMPILE)
+        mass = program_cache.compiled("montecarlo-mass", key, g, (v, mass_arrays(arrays, 0)),
+                                      devices, FAST_COMPILE)
         _variates_program(spec, scn.model, scn.disturbance.amplitude.shape[1],
                           scn.init.q.dtype, devices[0])
-        _COMPILED[key] = Programs(rollouts.result(), mass, sharding)
+        if pending is not None:
+            rollouts = pending.result()
+        _COMPILED[key] = Programs(rollouts, mass, sharding)
     return _COMPILED[key]
 
 

@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxrobust import config, kinematics, perturb, subtasks
+from jaxrobust import config, kinematics, perturb, program_cache, subtasks
 from jaxrobust import controller as ctl
 from jaxrobust import disturbance as dist_mod
 from jaxrobust import quaternion as quat
@@ -168,12 +168,27 @@ _inverse_from_starts = jax.jit(_inverse_rows, static_argnames=("position_only",)
 START_RESTARTS = (15, 16)  # the start search's restarts: near the guess, uniform in the box
 
 
-@functools.partial(jax.jit, static_argnames=("position_only",), compiler_options=FAST_COMPILE)
 def _start_search(model: Robot, p0, phi0, q_guess, position_only: bool):
     """The start pose's IK from ``q_guess`` and random restarts around it and in the joint
     box, in one program with the desired orientation's matrix and the restarts' draws:
     built eagerly they were ~30 programs of their own (the PRNG's three alone 1.6 s to
-    compile; ``benchmarks/RESULTS.md``, session 29)."""
+    compile; ``benchmarks/RESULTS.md``, session 29). Compiled once per robot structure,
+    argument shapes and task kind, and kept on disk for the next process
+    (:mod:`jaxrobust.program_cache`: a rerun's trace and lowering, 1.1 s, skipped)."""
+    args = (model, p0, phi0, q_guess)
+    leaves, tree = jax.tree_util.tree_flatten(args)
+    key = (position_only, tree, tuple((np.shape(x), str(jnp.result_type(x))) for x in leaves))
+    if key not in _START_PROGRAMS:
+        f = jax.jit(functools.partial(_start_search_body, position_only=position_only))
+        _START_PROGRAMS[key] = program_cache.compiled(
+            "scenario-start", key, f, args, jax.local_devices()[:1], FAST_COMPILE)
+    return _START_PROGRAMS[key](*args)
+
+
+_START_PROGRAMS: dict = {}
+
+
+def _start_search_body(model: Robot, p0, phi0, q_guess, position_only: bool):
     near, box = START_RESTARTS
     keys = jax.random.split(jax.random.PRNGKey(0), near + box)
     span = model.q_max - model.q_min

@@ -14,6 +14,7 @@ import pytest
 from conftest import assert_close
 
 from jaxrobust import dynamics, io, montecarlo, perturb, report, stats, uub, xla_setup
+from jaxrobust import program_cache as pcache
 from jaxrobust import rollout as ro
 from jaxrobust import scenario as S
 
@@ -144,6 +145,26 @@ def test_run_resume_and_two_devices_draw_the_same_samples(scn, spec, tmp_path):
             # differences grow along the run (seen: 1.9e-12 relative after 0.05 s at XLA's
             # default optimisation, 3.7e-10 in trace_z at the tests' -O0)
             np.testing.assert_allclose(data[k], data3[k], rtol=1e-8, atol=1e-300, err_msg=k)
+
+def test_a_rerun_loads_its_programs_from_disk_bit_for_bit(scn, spec, tmp_path):
+    """The next process's study (here: this one's, its compiled programs dropped) loads the
+    rollout, mass and draws' programs kept on disk (jaxrobust.program_cache) instead of
+    tracing them again, and computes the same samples bit for bit."""
+    data, _, _ = montecarlo.run(scn, spec, 6, 11, tmp_path / "a", chunk=4, progress=False)
+    held = dict(montecarlo._COMPILED)
+    montecarlo._COMPILED.clear()
+    before = dict(pcache.STATS)
+    try:
+        again, _, _ = montecarlo.run(scn, spec, 6, 11, tmp_path / "b", chunk=4,
+                                     progress=False)
+    finally:
+        montecarlo._COMPILED.update(held)
+    new = {k: pcache.STATS[k] - before.get(k, 0) for k in pcache.STATS}
+    assert new.get("hit") == 3 and not new.get("miss") and not new.get("stored"), new
+    assert data.keys() == again.keys()
+    for k in data:
+        np.testing.assert_array_equal(data[k], again[k], err_msg=k)
+
 
 def test_analysis_and_report(scn, spec, tmp_path):
     out = tmp_path / "rep"

@@ -140,10 +140,10 @@ def test_scenarios_of_one_robot_share_the_start_ik_program(paper_scenario):
     robot structure and task kind, the robot an argument: a scenario with another
     trajectory, start and gains reuses it (no retrace, no compile), and solves its own
     pose."""
-    before = S._start_search._cache_size()
+    before = len(S._START_PROGRAMS)
     other = S.load(overrides={"trajectory": {"center": [0.35, 0.1, 0.4]},
                               "gains": {"eps": 0.5}})
-    assert S._start_search._cache_size() == before >= 1
+    assert len(S._START_PROGRAMS) == before >= 1
     p, _ = kinematics.forward(other.model, other.init.q)
     assert np.max(np.abs(np.asarray(p) - np.asarray(other.trajectory.center))) < 1e-8
     assert not np.allclose(np.asarray(other.init.q), np.asarray(paper_scenario.init.q))
@@ -156,7 +156,7 @@ def test_scenarios_of_one_robot_share_the_start_ik_program(paper_scenario):
     rows = S._inverse_from_starts._cache_size()
     moved = S.load(overrides={**off, "gains": {"eps": 0.5}})
     assert S._inverse_from_starts._cache_size() == rows <= offset_before + 1
-    assert S._start_search._cache_size() == before
+    assert len(S._START_PROGRAMS) == before
     p, _ = kinematics.forward(moved.model, moved.init.q)
     want = np.asarray(moved.trajectory.center) + np.asarray(off["initial"]["position_offset"])
     assert np.max(np.abs(np.asarray(p) - want)) < 1e-8

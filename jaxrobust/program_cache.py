@@ -1,0 +1,262 @@
+"""Compiled programs kept on disk, keyed by what builds them, so that a rerun skips the
+trace and the lowering as well as XLA's compile.
+
+JAX's persistent compilation cache (:func:`jaxrobust.xla_setup.compile_cache_dir`) is
+keyed by the *lowered* module, so a rerun still traces and lowers every program before it
+finds the executable: for the Monte Carlo's rollout program alone that is 3-4 s of Python
+on every run (``benchmarks/RESULTS.md``, session 30). Here a program is keyed instead by
+the values its builder reads, the same key that keeps it compiled once per process (for
+the Monte Carlo: the controller, the rollout configuration, the spec, the chunk, the
+geometry; :func:`jaxrobust.montecarlo.compiled_programs`), together with everything else
+that shapes the program or the machine code:
+
+- the abstract arguments (tree structure, shapes, dtypes, weak types);
+- the devices (platform, ids, kinds, the client's platform version, the process);
+- a digest of every file of the ``jaxrobust`` package (its code and its robot and scenario
+  data), so any edit of the code is a miss;
+- the jax and jaxlib versions, every ``jax.config`` value, ``XLA_FLAGS`` and the compiler
+  options;
+- the host CPU (its model and feature flags: XLA:CPU compiles for the CPU it runs on).
+
+A key part of a type this module does not know how to render exactly raises
+:class:`Uncacheable` inside, and that program is compiled as usual, never looked up. The
+full key is stored with the program and compared on load, so two keys that collide in the
+file name are still told apart. A file that does not load (truncated, another format,
+another key) is a miss, and the program compiled then overwrites it.
+
+On only where JAX's persistent cache is on (``jax_compilation_cache_dir`` set: the
+command-line tools' default), in its folder ``jaxrobust-programs``, and only in a
+single-process job. A program is its serialised executable
+(:mod:`jax.experimental.serialize_executable`, zlib-compressed: the Monte Carlo's three
+about 1.6 MB together), a pickle: as trusted as the folder it is in, like JAX's own cache.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import enum
+import functools
+import hashlib
+import os
+import pickle
+import platform
+import tempfile
+import warnings
+import zlib
+from pathlib import Path
+
+import jax
+import numpy as np
+
+FORMAT = 1  # of the files written here
+FOLDER = "jaxrobust-programs"
+
+# Counts by outcome ("hit", "miss", "stored", "unreadable", "uncacheable", "off") for the
+# tests and benchmarks.
+STATS: collections.Counter = collections.Counter()
+
+
+class Uncacheable(TypeError):
+    """A key part this module cannot render exactly."""
+
+
+def _render(x) -> str:
+    """An exact, deterministic text of ``x`` (Python scalars, strings, enums, arrays by
+    digest, dataclasses, named tuples, sequences, dicts, dtypes, tree structures, devices,
+    ``jax.ShapeDtypeStruct``); :class:`Uncacheable` otherwise."""
+    if x is None or isinstance(x, (bool, int, float, complex, str, bytes)):
+        return f"{type(x).__name__}:{x!r}"
+    if isinstance(x, enum.Enum):
+        return f"{type(x).__qualname__}.{x.name}:{_render(x.value)}"
+    if isinstance(x, (np.dtype, type)) and not dataclasses.is_dataclass(x):
+        if isinstance(x, type) and not issubclass(x, np.generic):
+            raise Uncacheable(f"a class in a program key: {x!r}")
+        return f"dtype:{np.dtype(x).str}"
+    if isinstance(x, jax.tree_util.PyTreeDef):
+        return f"tree:{x}"
+    if isinstance(x, jax.Device):
+        return (f"device:{x.platform}:{x.id}:{x.device_kind}:{x.process_index}:"
+                f"{x.client.platform_version}")
+    if isinstance(x, jax.sharding.Mesh):
+        return (f"mesh:{x.axis_names}:{x.devices.shape}:"
+                f"{_render([d for d in x.devices.flat])}")
+    if isinstance(x, jax.ShapeDtypeStruct):
+        return f"aval:{x.shape}:{np.dtype(x.dtype).str}:{getattr(x, 'weak_type', False)}"
+    if isinstance(x, (np.ndarray, np.generic, jax.Array)):
+        if isinstance(x, jax.core.Tracer):
+            raise Uncacheable("a traced value in a program key")
+        a = np.asarray(x)
+        if a.dtype.kind not in "biufc":
+            raise Uncacheable(f"an array of dtype {a.dtype} in a program key")
+        digest = hashlib.sha256(np.ascontiguousarray(a).tobytes()).hexdigest()
+        return f"array:{a.dtype.str}:{a.shape}:{digest}"
+    if dataclasses.is_dataclass(x):
+        fields = ",".join(f"{f.name}={_render(getattr(x, f.name))}"
+                          for f in dataclasses.fields(x))
+        return f"{type(x).__module__}.{type(x).__qualname__}({fields})"
+    if isinstance(x, tuple) and hasattr(x, "_fields"):
+        fields = ",".join(f"{k}={_render(v)}" for k, v in zip(x._fields, x, strict=True))
+        return f"{type(x).__module__}.{type(x).__qualname__}({fields})"
+    if isinstance(x, (tuple, list)):
+        return f"{type(x).__name__}[{','.join(_render(v) for v in x)}]"
+    if isinstance(x, dict):
+        items = sorted((_render(k), _render(v)) for k, v in x.items())
+        return "dict{" + ",".join(f"{k}:{v}" for k, v in items) + "}"
+    raise Uncacheable(f"a {type(x).__qualname__} in a program key")
+
+
+def _aval(x):
+    if isinstance(x, jax.sharding.Mesh):
+        return (f"mesh:{x.axis_names}:{x.devices.shape}:"
+                f"{_render([d for d in x.devices.flat])}")
+    if isinstance(x, jax.ShapeDtypeStruct):
+        return x
+    return jax.ShapeDtypeStruct(np.shape(x), jax.dtypes.result_type(x),
+                                weak_type=getattr(x, "weak_type", False))
+
+
+@functools.cache
+def source_digest() -> str:
+    """A digest of every file of the installed ``jaxrobust`` package (names and bytes;
+    byte-code caches excluded)."""
+    root = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for path in sorted(root.rglob("*")):
+        if path.is_file() and "__pycache__" not in path.parts and path.suffix != ".pyc":
+            h.update(str(path.relative_to(root)).encode() + b"\0")
+            h.update(path.read_bytes() + b"\0")
+    return h.hexdigest()
+
+
+@functools.cache
+def _host_cpu() -> str:
+    parts = [platform.machine(), platform.processor()]
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                name = line.split(":", 1)[0].strip()
+                if name in ("model name", "flags", "Features", "CPU implementer", "CPU part"):
+                    parts.append(line.strip())
+                if not line.strip():  # the first processor's block is enough
+                    break
+    except OSError:
+        pass
+    return "|".join(parts)
+
+
+def _environment() -> str:
+    import jaxlib
+
+    config = sorted((k, repr(v)) for k, v in jax.config.values.items())
+    return "|".join([f"jax {jax.__version__}", f"jaxlib {jaxlib.__version__}",
+                     f"source {source_digest()}", f"XLA_FLAGS {os.environ.get('XLA_FLAGS', '')}",
+                     f"cpu {_host_cpu()}", repr(config)])
+
+
+def folder() -> Path | None:
+    """Where programs are kept: ``jaxrobust-programs`` in JAX's persistent cache folder,
+    or None (JAX's cache off, or a job of several processes)."""
+    base = jax.config.jax_compilation_cache_dir
+    if not base or jax.process_count() > 1:
+        return None
+    return Path(base) / FOLDER
+
+
+@dataclasses.dataclass(frozen=True)
+class Entry:
+    """Where one program is kept, and the full key it is kept under."""
+
+    path: Path
+    key: str
+
+
+def entry(what: str, key, args, devices, compiler_options=None) -> Entry | None:
+    """The :class:`Entry` of program ``what`` built from ``key`` for arguments like
+    ``args`` (arrays or ``jax.ShapeDtypeStruct``s) on ``devices``; None when programs are
+    not kept (:func:`folder`) or a part of the key cannot be rendered exactly."""
+    base = folder()
+    if base is None:
+        STATS["off"] += 1
+        return None
+    leaves, tree = jax.tree_util.tree_flatten(args)
+    try:
+        text = "\n".join([f"format {FORMAT}", what, _render(key), _render(tree),
+                          _render([_aval(x) for x in leaves]), _render(tuple(devices)),
+                          _render(dict(compiler_options or {})), _environment()])
+    except Uncacheable:
+        STATS["uncacheable"] += 1
+        return None
+    digest = hashlib.sha256(text.encode()).hexdigest()[:32]
+    return Entry(base / f"{what}-{digest}.program", text)
+
+
+def load(e: Entry | None, devices):
+    """The program kept at ``e``, loaded onto ``devices``; None if there is none, or it
+    does not load, or it was kept under another key."""
+    if e is None:
+        return None
+    from jax.experimental import serialize_executable
+
+    try:
+        with open(e.path, "rb") as fh:
+            stored = pickle.loads(zlib.decompress(fh.read()))
+    except FileNotFoundError:
+        STATS["miss"] += 1
+        return None
+    except Exception:  # truncated or not ours: compiled again and overwritten
+        STATS["unreadable"] += 1
+        return None
+    if not (isinstance(stored, dict) and stored.get("format") == FORMAT
+            and stored.get("key") == e.key):
+        STATS["unreadable"] += 1
+        return None
+    try:
+        compiled = serialize_executable.deserialize_and_load(
+            stored["payload"], stored["in_tree"], stored["out_tree"],
+            execution_devices=list(devices))
+    except Exception:
+        STATS["unreadable"] += 1
+        return None
+    STATS["hit"] += 1
+    return compiled
+
+
+def store(e: Entry | None, compiled):
+    """Keep ``compiled`` at ``e`` (written to a temporary file, then renamed: a reader
+    never sees half a file); returns ``compiled``. A program that cannot be serialised,
+    or a folder that cannot be written, only warns."""
+    if e is None:
+        return compiled
+    from jax.experimental import serialize_executable
+
+    try:
+        payload, in_tree, out_tree = serialize_executable.serialize(compiled)
+        data = zlib.compress(pickle.dumps({"format": FORMAT, "key": e.key, "payload": payload,
+                                           "in_tree": in_tree, "out_tree": out_tree},
+                                          protocol=pickle.HIGHEST_PROTOCOL), 1)  # ~5x less
+        e.path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=e.path.parent, prefix=e.path.name, suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as fh:
+                fh.write(data)
+            os.replace(tmp, e.path)
+        except BaseException:
+            os.unlink(tmp)
+            raise
+    except Exception as exc:  # the program still runs; only the rerun compiles again
+        warnings.warn(f"jaxrobust: a compiled program was not kept on disk ({exc})",
+                      stacklevel=2)
+        return compiled
+    STATS["stored"] += 1
+    return compiled
+
+
+def compiled(what: str, key, fun, args, devices, compiler_options=None):
+    """``fun.lower(*args).compile(compiler_options)``, or the program kept from an earlier
+    run under the same key (:func:`entry`); kept for the next run when compiled."""
+    e = entry(what, key, args, devices, compiler_options)
+    program = load(e, devices)
+    if program is None:
+        program = store(e, fun.lower(*args).compile(compiler_options=compiler_options))
+    return program

@@ -1,0 +1,124 @@
+"""Compiled programs kept on disk (jaxrobust.program_cache): a hit gives the same program,
+bit for bit; anything that shapes the program is part of its key; a bad file is a miss."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxrobust import config
+from jaxrobust import controller as ctl
+from jaxrobust import program_cache as pc
+from jaxrobust.xla_setup import FAST_COMPILE
+
+
+@pytest.fixture
+def kept(tmp_path, monkeypatch):
+    """Programs kept in a folder of this test's own."""
+    monkeypatch.setattr(pc, "folder", lambda: tmp_path)
+    return tmp_path
+
+
+def _program(scale):
+    # A pytree argument of the package's own (a dataclass pytree) and a plain array.
+    def f(g, x):
+        return {"y": g.K_p * jnp.sin(x) * scale, "n": jnp.sum(x > 0)}
+    return jax.jit(f)
+
+
+def _gains(dtype):
+    return ctl.Gains(**{f: jnp.asarray(0.5 + i, dtype)
+                        for i, f in enumerate(config.GAIN_FIELDS)})
+
+
+def _args(n=5, dtype=np.float64):
+    return _gains(dtype), jnp.linspace(-1.0, 2.0, n, dtype=dtype)
+
+
+def _dev():
+    return jax.local_devices()[:1]
+
+
+def test_a_kept_program_loads_and_computes_the_same_bits(kept):
+    args = _args()
+    before = dict(pc.STATS)
+    first = pc.compiled("t", ("key", 1), _program(2.0), args, _dev(), FAST_COMPILE)
+    assert pc.STATS["miss"] - before.get("miss", 0) == 1
+    assert pc.STATS["stored"] - before.get("stored", 0) == 1
+    (path,) = kept.iterdir()
+    assert path.name.startswith("t-") and path.suffix == ".program"
+    again = pc.compiled("t", ("key", 1), _program(2.0), args, _dev(), FAST_COMPILE)
+    assert pc.STATS["hit"] - before.get("hit", 0) == 1
+    a, b = first(*args), again(*args)
+    assert jax.tree.structure(a) == jax.tree.structure(b)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    # Other values of the same shapes: run-time inputs, not part of the key.
+    other = (_gains(np.float64), jnp.linspace(3.0, 4.0, 5))
+    np.testing.assert_array_equal(np.asarray(again(*other)["y"]),
+                                  np.asarray(_program(2.0)(*other)["y"]))
+
+
+def test_everything_that_shapes_a_program_is_in_its_key(kept, monkeypatch):
+    args = _args()
+    base = pc.entry("t", ("key", 0.1), args, _dev())
+    paths = {base.path}
+    variants = [
+        pc.entry("u", ("key", 0.1), args, _dev()),                         # another program
+        pc.entry("t", ("key", 0.1 + 2 ** -55), args, _dev()),              # one bit of a float
+        pc.entry("t", ("key", np.float64(0.1)), args, _dev()),             # another type
+        pc.entry("t", ("key", np.array([1.0, 2.0])), args, _dev()),        # an array's value
+        pc.entry("t", ("key", np.array([1.0, 2.0 + 2 ** -51])), args, _dev()),
+        pc.entry("t", ("key", 0.1), _args(6), _dev()),                     # a shape
+        pc.entry("t", ("key", 0.1), _args(dtype=np.float32), _dev()),      # a dtype
+        pc.entry("t", ("key", 0.1), (args[1], args[0]), _dev()),           # the tree
+        pc.entry("t", ("key", 0.1), args, _dev(), FAST_COMPILE),           # compiler options
+    ]
+    with monkeypatch.context() as m:                                       # the package's code
+        m.setattr(pc, "source_digest", lambda: "edited")
+        variants.append(pc.entry("t", ("key", 0.1), args, _dev()))
+    with monkeypatch.context() as m:                                       # XLA's flags
+        m.setenv("XLA_FLAGS", "--xla_cpu_enable_fast_math=true")
+        variants.append(pc.entry("t", ("key", 0.1), args, _dev()))
+    with jax.numpy_rank_promotion("warn"):                                 # a jax setting
+        variants.append(pc.entry("t", ("key", 0.1), args, _dev()))
+    for e in variants:
+        assert e is not None and e.key != base.key
+        paths.add(e.path)
+    assert len(paths) == len(variants) + 1
+    assert pc.entry("t", ("key", 0.1), args, _dev()) == base                # deterministic
+    # A key part that cannot be rendered exactly: not kept, but still compiled.
+    assert pc.entry("t", ("key", object()), args, _dev()) is None
+    out = pc.compiled("t", object(), _program(1.0), args, _dev())
+    np.testing.assert_array_equal(np.asarray(out(*args)["y"]),
+                                  np.asarray(_program(1.0)(*args)["y"]))
+    assert not any(kept.iterdir())
+
+
+def test_a_bad_or_foreign_file_is_a_miss_and_is_written_again(kept):
+    args = _args()
+    e = pc.entry("t", "k", args, _dev())
+    e.path.write_bytes(b"not a program")
+    before = dict(pc.STATS)
+    assert pc.load(e, _dev()) is None
+    assert pc.STATS["unreadable"] - before.get("unreadable", 0) == 1
+    program = pc.compiled("t", "k", _program(3.0), args, _dev())
+    assert pc.load(e, _dev()) is not None
+    # Another key's program under this name (a collision of the file name's digest): not
+    # loaded.
+    other = pc.Entry(e.path, e.key + "x")
+    before = dict(pc.STATS)
+    assert pc.load(other, _dev()) is None
+    assert pc.STATS["unreadable"] - before.get("unreadable", 0) == 1
+    np.testing.assert_array_equal(np.asarray(program(*args)["y"]),
+                                  np.asarray(_program(3.0)(*args)["y"]))
+
+
+def test_kept_only_beside_jax_compilation_cache():
+    base = jax.config.jax_compilation_cache_dir
+    assert base and pc.folder() == pc.Path(base) / pc.FOLDER  # the suite's session folder
+    try:
+        jax.config.update("jax_compilation_cache_dir", None)  # nothing compiles meanwhile
+        assert pc.folder() is None and pc.entry("t", "k", _args(), _dev()) is None
+    finally:
+        jax.config.update("jax_compilation_cache_dir", base)
