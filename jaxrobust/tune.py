@@ -56,7 +56,7 @@ import numpy as np
 import optax
 
 from jaxrobust import controller as ctl
-from jaxrobust import perturb
+from jaxrobust import perturb, program_cache
 from jaxrobust import rollout as ro
 from jaxrobust.config import GAIN_FIELDS, ConfigError
 from jaxrobust.scenario import content_key
@@ -465,12 +465,23 @@ def programs(requests) -> list:
             key = (kind, content_key(scn), obj, cfg, size, mesh, pattern)
             keys.append(key)
             if key not in _PROGRAMS and key not in todo:
-                lowered, wrap = _lower(kind, scn, obj, cfg, batch, mesh, mask)
+                jitted, args, wrap = _build(kind, scn, obj, cfg, batch, mesh, mask)
+                devices = jax.local_devices()[:1] if mesh is None else list(mesh.devices.flat)
+                kept = program_cache.entry(f"tune-{kind}", key, args, devices)
+                loaded = program_cache.load(kept, devices)  # a rerun's: no trace, no compile
+                if loaded is not None:
+                    _PROGRAMS[key] = wrap(loaded)
+                    continue
+                lowered = jitted.lower(*args)
                 # compiles while the next request is traced
-                todo[key] = (pool.submit(lowered.compile), wrap)
+                todo[key] = (pool.submit(_compile_and_keep, kept, lowered), wrap)
         for key, (fut, wrap) in todo.items():
             _PROGRAMS[key] = wrap(fut.result())
     return [_PROGRAMS[k] for k in keys]
+
+
+def _compile_and_keep(kept, lowered):
+    return program_cache.store(kept, lowered.compile())
 
 
 def _pattern(mask: Params) -> tuple:
@@ -478,9 +489,9 @@ def _pattern(mask: Params) -> tuple:
     return tuple(tuple(np.ravel(np.asarray(m)).tolist()) for m in jax.tree_util.tree_leaves(mask))
 
 
-def _lower(kind, scn, obj, cfg, batch, mesh, mask):
-    """``(lowered, wrap)``: the program of :func:`programs`, lowered, and what makes the
-    callable from its compiled form."""
+def _build(kind, scn, obj, cfg, batch, mesh, mask):
+    """``(jitted, args, wrap)``: the program of :func:`programs`, the arguments it is
+    lowered for, and what makes the callable from its compiled form."""
     if kind == "gradient":
         vg = gradient_function(scn, mask, obj, cfg, mesh)
         built = _pattern(mask)
@@ -513,7 +524,7 @@ def _lower(kind, scn, obj, cfg, batch, mesh, mask):
         return run
 
     jitted = jax.jit(f) if shardings is None else jax.jit(f, in_shardings=shardings)
-    return jitted.lower(*args), wrap
+    return jitted, args, wrap
 
 
 def batch_mesh(size: int):

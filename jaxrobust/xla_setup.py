@@ -102,7 +102,8 @@ def compile_cache_dir(environ=None) -> str | None:
     ``jaxrobust/xla`` under ``$XDG_CACHE_HOME`` (default ``~/.cache``). A user's own
     ``JAX_COMPILATION_CACHE_DIR`` takes precedence (JAX reads it itself): None here.
     The folder is not size-limited (JAX's limit needs the ``filelock`` package): a program
-    takes a few MB; delete the folder to clear it."""
+    takes a few MB; delete the folder to clear it. Its subfolder ``jaxrobust-programs``
+    keeps whole programs, traced and lowered (:mod:`jaxrobust.program_cache`)."""
     env = os.environ if environ is None else environ
     if env.get("JAX_COMPILATION_CACHE_DIR"):
         return None
