@@ -346,7 +346,7 @@ def compiled_programs(scn, spec, chunk, devices, arrays) -> Programs:
         pending = None
         if rollouts is None:
             lowered = f.lower(v, arrays)
-            pending = pool.submit(lambda: program_cache.store(kept, lowered.compile()))
+            pending = pool.submit(program_cache.compile_and_keep, kept, lowered)
         g, _ = mass_function(scn, spec, devices)
         mass = program_cache.compiled("montecarlo-mass", key, g, (v, mass_arrays(arrays, 0)),
                                       devices, FAST_COMPILE)

@@ -22,7 +22,9 @@ A key part of a type this module does not know how to render exactly raises
 :class:`Uncacheable` inside, and that program is compiled as usual, never looked up. The
 full key is stored with the program and compared on load, so two keys that collide in the
 file name are still told apart. A file that does not load (truncated, another format,
-another key) is a miss, and the program compiled then overwrites it.
+another key) is a miss, and the program compiled then overwrites it. Only a program
+compiled in this process is kept, never one that JAX's own cache supplied: jaxlib 0.10.2
+serialises those without some of their functions (they load, then fail when run).
 
 On only where JAX's persistent cache is on (``jax_compilation_cache_dir`` set: the
 command-line tools' default), in its folder ``jaxrobust-programs``, and only in a
@@ -42,6 +44,7 @@ import os
 import pickle
 import platform
 import tempfile
+import threading
 import warnings
 import zlib
 from pathlib import Path
@@ -49,12 +52,27 @@ from pathlib import Path
 import jax
 import numpy as np
 
-FORMAT = 1  # of the files written here
+FORMAT = 2  # of the files written here (1: could hold programs from JAX's cache)
 FOLDER = "jaxrobust-programs"
 
-# Counts by outcome ("hit", "miss", "stored", "unreadable", "uncacheable", "off") for the
-# tests and benchmarks.
+# Counts by outcome ("hit", "miss", "stored", "unreadable", "uncacheable", "off",
+# "from_jax_cache") for the tests and benchmarks.
 STATS: collections.Counter = collections.Counter()
+
+# JAX's persistent-cache hits of the current thread. jaxlib 0.10.2's XLA:CPU serialises an
+# executable that JAX loaded from its own cache without some of its functions: loaded
+# again, it fails when run ("NOT_FOUND: Function wrapped_reduce not found"). So a program
+# is kept only when it was compiled here, never when JAX's cache supplied it; JAX reports
+# each hit synchronously, in the thread that compiles.
+_THREAD = threading.local()
+
+
+def _count_jax_cache_hits(event: str, **_):
+    if event == "/jax/compilation_cache/cache_hits":
+        _THREAD.jax_hits = getattr(_THREAD, "jax_hits", 0) + 1
+
+
+jax.monitoring.register_event_listener(_count_jax_cache_hits)
 
 
 class Uncacheable(TypeError):
@@ -222,10 +240,22 @@ def load(e: Entry | None, devices):
     return compiled
 
 
+def compile_and_keep(e: Entry | None, lowered, compiler_options=None):
+    """``lowered.compile(compiler_options)``, kept at ``e`` (:func:`store`) unless JAX's
+    persistent cache supplied it (see ``_THREAD``)."""
+    before = getattr(_THREAD, "jax_hits", 0)
+    compiled = lowered.compile(compiler_options=compiler_options)
+    if e is not None and getattr(_THREAD, "jax_hits", 0) != before:
+        STATS["from_jax_cache"] += 1
+        return compiled
+    return store(e, compiled)
+
+
 def store(e: Entry | None, compiled):
     """Keep ``compiled`` at ``e`` (written to a temporary file, then renamed: a reader
-    never sees half a file); returns ``compiled``. A program that cannot be serialised,
-    or a folder that cannot be written, only warns."""
+    never sees half a file); returns ``compiled``. Only for a program compiled in this
+    process (:func:`compile_and_keep`). A program that cannot be serialised, or a folder that
+    cannot be written, only warns."""
     if e is None:
         return compiled
     from jax.experimental import serialize_executable
@@ -258,5 +288,5 @@ def compiled(what: str, key, fun, args, devices, compiler_options=None):
     e = entry(what, key, args, devices, compiler_options)
     program = load(e, devices)
     if program is None:
-        program = store(e, fun.lower(*args).compile(compiler_options=compiler_options))
+        program = compile_and_keep(e, fun.lower(*args), compiler_options)
     return program

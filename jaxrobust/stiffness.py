@@ -12,10 +12,12 @@ control rate ``1 / T`` as that constraint (``Objective.control_rate``).
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from jaxrobust import dynamics
+from jaxrobust.xla_setup import FAST_COMPILE
 
 RK4_STABILITY_LIMIT = 2.785  # classical RK4 on the negative real axis: dt * lambda < 2.785
 # A gain held over one control period T (zero-order hold): r_(k+1) = (1 - T lambda) r_k,
@@ -25,7 +27,12 @@ ZOH_STABILITY_LIMIT = 2.0
 
 def min_inertia(scn) -> float:
     """Smallest eigenvalue of the nominal ``M`` at the start of scenario ``scn`` (kg m^2)."""
-    return float(np.linalg.eigvalsh(np.asarray(dynamics.mass_matrix(scn.model, scn.init.q)))[0])
+    return float(np.linalg.eigvalsh(np.asarray(_mass_matrix(scn.model, scn.init.q)))[0])
+
+
+# One compiled program per robot structure (op by op, the scalar-level mass matrix was
+# ~1 s of dispatch per call, four calls per ``tune`` run).
+_mass_matrix = jax.jit(dynamics.mass_matrix, compiler_options=FAST_COMPILE)
 
 
 def robust_rate(gains, lam_min):

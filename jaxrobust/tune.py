@@ -46,6 +46,7 @@ The paper tuned (51) by hand. :func:`tune` makes that a repeatable optimisation:
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, NamedTuple
@@ -169,12 +170,22 @@ class Batch(NamedTuple):
 
 
 def make_batch(scn: Scenario, spec: perturb.Spec, seed: int, size: int) -> Batch:
-    """``size`` perturbed samples drawn exactly as the Monte Carlo draws them."""
-    def one(i):
-        v, plant, dist, init = perturb.draw(spec, seed, i, scn.model, scn.disturbance, scn.init)
-        return plant, dist, init, v["noise_key"]
+    """``size`` perturbed samples drawn exactly as the Monte Carlo draws them; one program
+    per (spec, size, robot structure), the seed's key and the scenario its inputs (a fresh
+    program per call traced and compiled again each time: 0.8 s a batch, six per ``tune``
+    run)."""
+    return Batch(*_batch_program(spec, size)(perturb.seed_key(seed), scn.model,
+                                             scn.disturbance, scn.init))
 
-    return Batch(*jax.jit(jax.vmap(one))(jnp.arange(size)))
+
+@functools.cache
+def _batch_program(spec: perturb.Spec, size: int):
+    def draw_all(key, model, disturbance, init):
+        def one(i):
+            v, plant, dist, ini = perturb.draw(spec, key, i, model, disturbance, init)
+            return plant, dist, ini, v["noise_key"]
+        return jax.vmap(one)(jnp.arange(size))
+    return jax.jit(draw_all)
 
 
 def stiffness_penalty(gains: ctl.Gains, lam_min, dt, obj: Objective):
@@ -474,14 +485,10 @@ def programs(requests) -> list:
                     continue
                 lowered = jitted.lower(*args)
                 # compiles while the next request is traced
-                todo[key] = (pool.submit(_compile_and_keep, kept, lowered), wrap)
+                todo[key] = (pool.submit(program_cache.compile_and_keep, kept, lowered), wrap)
         for key, (fut, wrap) in todo.items():
             _PROGRAMS[key] = wrap(fut.result())
     return [_PROGRAMS[k] for k in keys]
-
-
-def _compile_and_keep(kept, lowered):
-    return program_cache.store(kept, lowered.compile())
 
 
 def _pattern(mask: Params) -> tuple:

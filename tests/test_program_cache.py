@@ -1,6 +1,11 @@
 """Compiled programs kept on disk (jaxrobust.program_cache): a hit gives the same program,
 bit for bit; anything that shapes the program is part of its key; a bad file is a miss."""
 
+import json
+import subprocess
+import sys
+import textwrap
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -122,3 +127,42 @@ def test_kept_only_beside_jax_compilation_cache():
         assert pc.folder() is None and pc.entry("t", "k", _args(), _dev()) is None
     finally:
         jax.config.update("jax_compilation_cache_dir", base)
+
+
+
+def test_a_program_from_jax_cache_is_not_kept(tmp_path):
+    """jaxlib 0.10.2 serialises an executable that JAX loaded from its persistent cache
+    without some of its functions (it loads, then fails when run): such a program is never
+    kept. This process compiles the program into JAX's cache (the suite's session folder);
+    the next process, whose key is not kept yet, gets it from there and keeps nothing."""
+    src = ("def f(x):\n"
+           "    return jnp.sum(jnp.where(x > 0, jnp.sin(x) * 3.0, jnp.cos(x)) * x[::-1])\n")
+    space = {"jnp": jnp}
+    exec(src, space)
+    f = space["f"]
+    x = jnp.linspace(-1.0, 2.0, 9)
+    floor = jax.config.jax_persistent_cache_min_compile_time_secs
+    try:
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+        jax.jit(f).lower(x).compile()  # written to JAX's cache
+    finally:
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", floor)
+    code = textwrap.dedent(f"""
+        import json
+        from pathlib import Path
+        import jax, jax.numpy as jnp
+        jax.config.update("jax_enable_x64", True)
+        from jaxrobust import program_cache as pc
+        pc.folder = lambda: Path({str(tmp_path)!r})
+    """) + src + textwrap.dedent("""
+        x = jnp.linspace(-1.0, 2.0, 9)
+        p = pc.compiled("t", "k", jax.jit(f), (x,), jax.local_devices()[:1])
+        print(json.dumps([dict(pc.STATS), float(p(x))]))
+    """)
+    for _ in range(2):
+        out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True,
+                             text=True, timeout=300).stdout
+        stats, value = json.loads(out.splitlines()[-1])
+        assert stats.get("from_jax_cache") == 1 and not stats.get("stored"), stats
+        assert not any(tmp_path.iterdir())
+        assert value == float(jax.jit(f)(x))
