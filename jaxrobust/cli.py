@@ -156,8 +156,8 @@ def build_parser() -> argparse.ArgumentParser:
                                                     "scenario's"))
     s.add_argument("--iterations", type=int, default=5,
                    help="Adam iterations (default 5: with the default --lr 0.6, 39.7x lower "
-                        "held-out tracking cost than the gains (51) after 3 min 22 s of "
-                        "tuning on 2 cores, compile included, benchmarks/RESULTS.md)")
+                        "held-out tracking cost than the gains (51) after 56 s of tuning on "
+                        "2 cores, compile included (session 26), benchmarks/RESULTS.md)")
     s.add_argument("--batch", type=int, default=16)
     s.add_argument("--uncertainty", type=float, default=0.2)
     s.add_argument("--seed", type=int, default=0)

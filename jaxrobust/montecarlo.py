@@ -188,9 +188,8 @@ def _variates_program(spec: perturb.Spec, model, n_dist: int, dtype, device):
     key = ("variates", spec, jax.tree_util.tree_structure(model), model.dof, n_dist,
            str(dtype), device)
     if key not in _COMPILED:
-        f = jax.jit(jax.vmap(lambda i, k, m: perturb.sample_variates(spec, k, i, m, n_dist,
-                                                                     dtype),
-                             in_axes=(0, None, None)))
+        f = jax.vmap(lambda i, k, m: perturb.sample_variates(spec, k, i, m, n_dist, dtype),
+                     in_axes=(0, None, None))
         idx = jax.device_put(np.zeros(VARIATE_BLOCK, np.int32), device)
         _COMPILED[key] = program_cache.compiled(
             "montecarlo-variates", key, f, (idx, perturb.seed_key(0), model), [device],
@@ -265,9 +264,11 @@ def _plain(x):
 _COMPILED: dict = {}
 
 
-def _over_samples(f, devices):
+def _over_samples(f, devices, kept=None):
     """``jit`` of the per-chunk function ``f(variates, arrays)`` with the samples'
-    variates (:func:`draws`) split over ``devices``, and the sharding of the variates."""
+    variates (:func:`draws`) split over ``devices``, and the sharding of the variates;
+    named for ``kept``, its :mod:`~jaxrobust.program_cache` entry."""
+    f = program_cache.named(f, kept)
     # shard_map over a mesh of the devices (one device included), not a sharded jit: each
     # device runs the same local program on its ``chunk / devices`` samples, and the large
     # rollout program is not SPMD-partitioned (it compiles as fast as on one device).
@@ -279,15 +280,17 @@ def _over_samples(f, devices):
     return f, sharding
 
 
-def batch_function(scn: S.Scenario, spec: perturb.Spec, devices):
+def batch_function(scn: S.Scenario, spec: perturb.Spec, devices, kept=None):
     """The jitted batch program ``f(variates, arrays)`` (the rollouts: :func:`sample_function`
-    over a chunk of samples' :func:`draws`) and the sharding of the variates."""
+    over a chunk of samples' :func:`draws`) and the sharding of the variates (``kept``: its
+    :mod:`~jaxrobust.program_cache` entry, which names it)."""
     one, cfg = sample_function(scn, spec)
     per_device = la.vmap_padded(one, np.dtype(scn.init.q.dtype).itemsize)
-    return _over_samples(lambda v, a: shard_worst(per_device(v, a), cfg.stop_mask), devices)
+    return _over_samples(lambda v, a: shard_worst(per_device(v, a), cfg.stop_mask), devices,
+                         kept)
 
 
-def mass_function(scn: S.Scenario, spec: perturb.Spec, devices):
+def mass_function(scn: S.Scenario, spec: perturb.Spec, devices, kept=None):
     """The jitted program ``f(variates, mass_arrays(arrays, seed)) -> (m1, m2)``, each
     ``(chunk,)``: Theorem 1's extreme eigenvalues of each sample's plant ``M(q)`` over its
     start and the study's random configurations (:func:`jaxrobust.uub.mass_bounds`; the
@@ -305,7 +308,7 @@ def mass_function(scn: S.Scenario, spec: perturb.Spec, devices):
         plant, _, init = perturb.apply(spec, v, model, a["disturbance"], a["init"])
         return uub.mass_bounds(plant, model, init.q, a["config_key"])
 
-    return _over_samples(lambda v, a: jax.vmap(one, in_axes=(0, None))(v, a), devices)
+    return _over_samples(lambda v, a: jax.vmap(one, in_axes=(0, None))(v, a), devices, kept)
 
 
 def mass_arrays(arrays: dict, seed: int) -> dict:
@@ -339,17 +342,20 @@ def compiled_programs(scn, spec, chunk, devices, arrays) -> Programs:
     if key in _COMPILED:
         return _COMPILED[key]
     v = variates_shapes(scn, spec, chunk)
-    f, sharding = batch_function(scn, spec, devices)
     kept = program_cache.entry("montecarlo-rollouts", key, (v, arrays), devices)
+    f, sharding = batch_function(scn, spec, devices, kept)
     rollouts = program_cache.load(kept, devices)  # a rerun's, traced and compiled before
+    m_args = (v, mass_arrays(arrays, 0))
+    m_kept = program_cache.entry("montecarlo-mass", key, m_args, devices, FAST_COMPILE)
     with ThreadPoolExecutor(1) as pool:
         pending = None
         if rollouts is None:
             lowered = f.lower(v, arrays)
             pending = pool.submit(program_cache.compile_and_keep, kept, lowered)
-        g, _ = mass_function(scn, spec, devices)
-        mass = program_cache.compiled("montecarlo-mass", key, g, (v, mass_arrays(arrays, 0)),
-                                      devices, FAST_COMPILE)
+        mass = program_cache.load(m_kept, devices)
+        if mass is None:
+            g, _ = mass_function(scn, spec, devices, m_kept)
+            mass = program_cache.compile_and_keep(m_kept, g.lower(*m_args), FAST_COMPILE)
         _variates_program(spec, scn.model, scn.disturbance.amplitude.shape[1],
                           scn.init.q.dtype, devices[0])
         if pending is not None:

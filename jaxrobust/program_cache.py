@@ -183,10 +183,29 @@ def folder() -> Path | None:
 
 @dataclasses.dataclass(frozen=True)
 class Entry:
-    """Where one program is kept, and the full key it is kept under."""
+    """Where one program is kept, the full key it is kept under, and the name its module
+    is lowered under (:func:`named`)."""
 
     path: Path
     key: str
+    name: str
+
+
+def named(fun, e: Entry | None):
+    """``fun`` (to be jitted) under the name of ``e``'s program, so that its lowered module,
+    and with it JAX's own cache key, belongs to this key alone: JAX's cache can then supply
+    the program only where this key's file was lost, not from another key's (older) module,
+    which would never let it be kept (:func:`compile_and_keep`). The name changes no
+    arithmetic. ``fun`` itself without an entry."""
+    if e is None:
+        return fun
+
+    @functools.wraps(fun)
+    def program(*args, **kwargs):
+        return fun(*args, **kwargs)
+
+    program.__name__ = program.__qualname__ = e.name
+    return program
 
 
 def entry(what: str, key, args, devices, compiler_options=None) -> Entry | None:
@@ -206,7 +225,8 @@ def entry(what: str, key, args, devices, compiler_options=None) -> Entry | None:
         STATS["uncacheable"] += 1
         return None
     digest = hashlib.sha256(text.encode()).hexdigest()[:32]
-    return Entry(base / f"{what}-{digest}.program", text)
+    name = "".join(c if c.isalnum() else "_" for c in what) + "_" + digest[:16]
+    return Entry(base / f"{what}-{digest}.program", text, name)
 
 
 def load(e: Entry | None, devices):
@@ -282,11 +302,13 @@ def store(e: Entry | None, compiled):
     return compiled
 
 
-def compiled(what: str, key, fun, args, devices, compiler_options=None):
-    """``fun.lower(*args).compile(compiler_options)``, or the program kept from an earlier
-    run under the same key (:func:`entry`); kept for the next run when compiled."""
+def compiled(what: str, key, fun, args, devices, compiler_options=None, **jit_kwargs):
+    """``jax.jit(fun, **jit_kwargs).lower(*args).compile(compiler_options)``, or the program
+    kept from an earlier run under the same key (:func:`entry`); kept for the next run when
+    compiled."""
     e = entry(what, key, args, devices, compiler_options)
     program = load(e, devices)
     if program is None:
-        program = compile_and_keep(e, fun.lower(*args), compiler_options)
+        lowered = jax.jit(named(fun, e), **jit_kwargs).lower(*args)
+        program = compile_and_keep(e, lowered, compiler_options)
     return program

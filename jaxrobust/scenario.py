@@ -179,7 +179,7 @@ def _start_search(model: Robot, p0, phi0, q_guess, position_only: bool):
     leaves, tree = jax.tree_util.tree_flatten(args)
     key = (position_only, tree, tuple((np.shape(x), str(jnp.result_type(x))) for x in leaves))
     if key not in _START_PROGRAMS:
-        f = jax.jit(functools.partial(_start_search_body, position_only=position_only))
+        f = functools.partial(_start_search_body, position_only=position_only)
         _START_PROGRAMS[key] = program_cache.compiled(
             "scenario-start", key, f, args, jax.local_devices()[:1], FAST_COMPILE)
     return _START_PROGRAMS[key](*args)

@@ -476,13 +476,15 @@ def programs(requests) -> list:
             key = (kind, content_key(scn), obj, cfg, size, mesh, pattern)
             keys.append(key)
             if key not in _PROGRAMS and key not in todo:
-                jitted, args, wrap = _build(kind, scn, obj, cfg, batch, mesh, mask)
+                f, args, shardings, wrap = _build(kind, scn, obj, cfg, batch, mesh, mask)
                 devices = jax.local_devices()[:1] if mesh is None else list(mesh.devices.flat)
                 kept = program_cache.entry(f"tune-{kind}", key, args, devices)
                 loaded = program_cache.load(kept, devices)  # a rerun's: no trace, no compile
                 if loaded is not None:
                     _PROGRAMS[key] = wrap(loaded)
                     continue
+                f = program_cache.named(f, kept)
+                jitted = jax.jit(f) if shardings is None else jax.jit(f, in_shardings=shardings)
                 lowered = jitted.lower(*args)
                 # compiles while the next request is traced
                 todo[key] = (pool.submit(program_cache.compile_and_keep, kept, lowered), wrap)
@@ -497,8 +499,9 @@ def _pattern(mask: Params) -> tuple:
 
 
 def _build(kind, scn, obj, cfg, batch, mesh, mask):
-    """``(jitted, args, wrap)``: the program of :func:`programs`, the arguments it is
-    lowered for, and what makes the callable from its compiled form."""
+    """``(f, args, shardings, wrap)``: the program of :func:`programs` (to be jitted with
+    ``shardings`` as its input shardings), the arguments it is lowered for, and what makes
+    the callable from its compiled form."""
     if kind == "gradient":
         vg = gradient_function(scn, mask, obj, cfg, mesh)
         built = _pattern(mask)
@@ -530,8 +533,7 @@ def _build(kind, scn, obj, cfg, batch, mesh, mask):
         run.compiled = compiled  # its memory_analysis() etc.
         return run
 
-    jitted = jax.jit(f) if shardings is None else jax.jit(f, in_shardings=shardings)
-    return jitted, args, wrap
+    return f, args, shardings, wrap
 
 
 def batch_mesh(size: int):

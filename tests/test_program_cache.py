@@ -111,7 +111,7 @@ def test_a_bad_or_foreign_file_is_a_miss_and_is_written_again(kept):
     assert pc.load(e, _dev()) is not None
     # Another key's program under this name (a collision of the file name's digest): not
     # loaded.
-    other = pc.Entry(e.path, e.key + "x")
+    other = pc.Entry(e.path, e.key + "x", e.name)
     before = dict(pc.STATS)
     assert pc.load(other, _dev()) is None
     assert pc.STATS["unreadable"] - before.get("unreadable", 0) == 1
@@ -130,11 +130,14 @@ def test_kept_only_beside_jax_compilation_cache():
 
 
 
-def test_a_program_from_jax_cache_is_not_kept(tmp_path):
+
+def test_programs_from_jax_cache_are_never_kept(tmp_path):
     """jaxlib 0.10.2 serialises an executable that JAX loaded from its persistent cache
-    without some of its functions (it loads, then fails when run): such a program is never
-    kept. This process compiles the program into JAX's cache (the suite's session folder);
-    the next process, whose key is not kept yet, gets it from there and keeps nothing."""
+    without some of its functions (it loads, then fails when run "NOT_FOUND: Function ...
+    not found"): such a program is never kept. A kept program's module is named for its
+    key, so an older module of the same function in JAX's cache (this process's, here)
+    does not stand in the way of keeping it; JAX's copy of a kept program is used only
+    where the kept file was lost, and is not kept again."""
     src = ("def f(x):\n"
            "    return jnp.sum(jnp.where(x > 0, jnp.sin(x) * 3.0, jnp.cos(x)) * x[::-1])\n")
     space = {"jnp": jnp}
@@ -144,7 +147,7 @@ def test_a_program_from_jax_cache_is_not_kept(tmp_path):
     floor = jax.config.jax_persistent_cache_min_compile_time_secs
     try:
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-        jax.jit(f).lower(x).compile()  # written to JAX's cache
+        jax.jit(f).lower(x).compile()  # into JAX's cache (the suite's session folder)
     finally:
         jax.config.update("jax_persistent_cache_min_compile_time_secs", floor)
     code = textwrap.dedent(f"""
@@ -152,17 +155,25 @@ def test_a_program_from_jax_cache_is_not_kept(tmp_path):
         from pathlib import Path
         import jax, jax.numpy as jnp
         jax.config.update("jax_enable_x64", True)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
         from jaxrobust import program_cache as pc
         pc.folder = lambda: Path({str(tmp_path)!r})
     """) + src + textwrap.dedent("""
         x = jnp.linspace(-1.0, 2.0, 9)
-        p = pc.compiled("t", "k", jax.jit(f), (x,), jax.local_devices()[:1])
+        p = pc.compiled("t", "k", f, (x,), jax.local_devices()[:1])
         print(json.dumps([dict(pc.STATS), float(p(x))]))
     """)
-    for _ in range(2):
+
+    def run():
         out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True,
                              text=True, timeout=300).stdout
         stats, value = json.loads(out.splitlines()[-1])
-        assert stats.get("from_jax_cache") == 1 and not stats.get("stored"), stats
-        assert not any(tmp_path.iterdir())
         assert value == float(jax.jit(f)(x))
+        return {k: v for k, v in stats.items() if k != "off"}
+
+    assert run() == {"miss": 1, "stored": 1}  # compiled anew, under its key's name
+    (kept,) = tmp_path.iterdir()
+    assert run() == {"hit": 1}
+    kept.unlink()  # lost: JAX's cache supplies the program, which is not kept
+    assert run() == {"miss": 1, "from_jax_cache": 1}
+    assert not any(tmp_path.iterdir())
