@@ -553,7 +553,7 @@ _COS = (4.16666666666666019037e-02, -1.38888888888741095749e-03, 2.4801587289476
 def _horner(coeffs, z):
     out = coeffs[-1]
     for c in coeffs[-2::-1]:
-        out = c + z * out
+        out = add(c, mul(z, out))
     return out
 
 
@@ -624,6 +624,44 @@ def from_columns(cols):
     return jnp.stack([jnp.stack(c) for c in cols], axis=-1)
 
 
+# The scalar arithmetic of the helpers below, as the primitive itself wherever jnp's operator
+# would only check its operands and forward them: two values of one dtype and shape, or a
+# float64 scalar and a Python float (weakly typed, as jnp makes it). The same equations
+# enters the jaxpr, without jnp's wrapper around it (a ``jit`` of its own, entered and left
+# per operation: ~8,500 of the ~12,400 in tracing the Monte Carlo program were these
+# helpers'). Anything else (other dtypes, broadcasting, float32 with Python floats) goes
+# through jnp as before.
+_F64 = np.dtype(np.float64)
+
+
+def _plain(a, b) -> bool:
+    # NumPy values stay NumPy's (computed on the host, as ``*`` computes them).
+    if type(a) is float:
+        return isinstance(b, jax.Array) and b.dtype == _F64 and b.shape == ()
+    if type(b) is float:
+        return isinstance(a, jax.Array) and a.dtype == _F64 and a.shape == ()
+    # A weakly typed operand beside a strong one: jnp converts it first (a no-op convert in
+    # the module); left to jnp, so the module stays the same.
+    return (isinstance(a, jax.Array) and isinstance(b, jax.Array) and a.dtype == b.dtype
+            and a.shape == b.shape and a.aval.weak_type == b.aval.weak_type)
+
+
+def mul(a, b):
+    return jax.lax.mul(a, b) if _plain(a, b) else a * b
+
+
+def add(a, b):
+    return jax.lax.add(a, b) if _plain(a, b) else a + b
+
+
+def sub(a, b):
+    return jax.lax.sub(a, b) if _plain(a, b) else a - b
+
+
+def neg(a):
+    return jax.lax.neg(a) if isinstance(a, jax.Array) and a.dtype == _F64 else -a
+
+
 # Structural arithmetic: None is an exact 0 known when tracing, and a Python float a constant
 # (of a concrete geometry: jaxrobust.kinematics.kin_params), whose 0 and +-1 fold. XLA keeps
 # x * 0 and x + 0 for floats (they differ for NaN, inf and -0), so the joint frames' sparse
@@ -641,20 +679,20 @@ def smul(a, b):
         if _const(x, 1.0):
             return y
         if _const(x, -1.0):
-            return -y
-    return a * b
+            return neg(y)
+    return mul(a, b)
 
 
 def sadd(a, b):
     if a is None or _const(a, 0.0):
         return b
-    return a if b is None or _const(b, 0.0) else a + b
+    return a if b is None or _const(b, 0.0) else add(a, b)
 
 
 def ssub(a, b):
     if b is None or _const(b, 0.0):
         return a
-    return -b if a is None or _const(a, 0.0) else a - b
+    return neg(b) if a is None or _const(a, 0.0) else sub(a, b)
 
 
 def sadd3(u, v):
@@ -688,37 +726,38 @@ def dense(v):
 
 
 def add3(a, b):
-    return (a[0] + b[0], a[1] + b[1], a[2] + b[2])
+    return (add(a[0], b[0]), add(a[1], b[1]), add(a[2], b[2]))
 
 
 def sub3(a, b):
-    return (a[0] - b[0], a[1] - b[1], a[2] - b[2])
+    return (sub(a[0], b[0]), sub(a[1], b[1]), sub(a[2], b[2]))
 
 
 def scale3(s, a):
-    return (s * a[0], s * a[1], s * a[2])
+    return (mul(s, a[0]), mul(s, a[1]), mul(s, a[2]))
 
 
 def dot3(a, b):
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+    return add(add(mul(a[0], b[0]), mul(a[1], b[1])), mul(a[2], b[2]))
 
 
 def dotn(a, b):
     """``sum_i a_i b_i`` of two equal-length sequences of scalars."""
-    s = a[0] * b[0]
+    s = mul(a[0], b[0])
     for x, y in zip(a[1:], b[1:], strict=True):
-        s = s + x * y
+        s = add(s, mul(x, y))
     return s
 
 
 def cross3(a, b):
-    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+    return (sub(mul(a[1], b[2]), mul(a[2], b[1])), sub(mul(a[2], b[0]), mul(a[0], b[2])),
+            sub(mul(a[0], b[1]), mul(a[1], b[0])))
 
 
 def rotate3(R, x):
     """``R x`` for ``R`` as column 3-tuples: ``x0 R[:, 0] + x1 R[:, 1] + x2 R[:, 2]``."""
     X, Y, Z = R
-    return tuple(X[i] * x[0] + Y[i] * x[1] + Z[i] * x[2] for i in range(3))
+    return tuple(add(add(mul(X[i], x[0]), mul(Y[i], x[1])), mul(Z[i], x[2])) for i in range(3))
 
 
 def sym3(A):
@@ -729,9 +768,7 @@ def sym3(A):
 def sym_mv3(S, x):
     """``S x`` for a symmetric ``S = (xx, yy, zz, xy, yz, xz)``."""
     xx, yy, zz, xy, yz, xz = S
-    return (xx * x[0] + xy * x[1] + xz * x[2],
-            xy * x[0] + yy * x[1] + yz * x[2],
-            xz * x[0] + yz * x[1] + zz * x[2])
+    return (dot3((xx, xy, xz), x), dot3((xy, yy, yz), x), dot3((xz, yz, zz), x))
 
 
 def congruence3(R, S):
@@ -742,7 +779,7 @@ def congruence3(R, S):
     X, Y, Z = R
 
     def entry(i, j):  # (R S R^T)_ij = sum_b (R S)_ib R_jb
-        return RS[0][i] * X[j] + RS[1][i] * Y[j] + RS[2][i] * Z[j]
+        return dot3((RS[0][i], RS[1][i], RS[2][i]), (X[j], Y[j], Z[j]))
 
     return (entry(0, 0), entry(1, 1), entry(2, 2), entry(0, 1), entry(1, 2), entry(0, 2))
 
