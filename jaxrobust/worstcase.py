@@ -46,7 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxrobust import montecarlo, perturb, stats, uub
+from jaxrobust import montecarlo, perturb, program_cache, stats, uub
 from jaxrobust import rollout as ro
 from jaxrobust.config import ConfigError
 from jaxrobust.scenario import content_key
@@ -220,7 +220,9 @@ def gradient_program(scn: Scenario, spec: perturb.Spec, sc: SearchConfig, u, fix
     if key not in _GRADIENTS:
         c, h = box(spec, scn.model, scn.disturbance.amplitude.shape[1], scn.init.q.dtype)
         f, _ = evaluate_function(scn, spec, sc, checkpoint=True)
-        _GRADIENTS[key] = jax.jit(box_gradient(f, c, h)).lower(u, fixed, arrays).compile()
+        # kept on disk for the next run (its trace alone is ~24 s: reverse mode)
+        _GRADIENTS[key] = program_cache.compiled("worstcase-gradient", key, box_gradient(f, c, h),
+                                                 (u, fixed, arrays), jax.local_devices()[:1])
     return _GRADIENTS[key]
 
 
@@ -259,7 +261,7 @@ def search(scn: Scenario, spec: perturb.Spec, sc: SearchConfig = SearchConfig(),
     f_eval, cfg = evaluate_function(scn, spec, sc, checkpoint=False)
 
     draws_b = lambda idx: montecarlo.draws(scn, spec, sc.seed, idx)  # the Monte Carlo's draws
-    forward = jax.jit(jax.vmap(lambda v, fx, a: f_eval(v, fx, a)[1], in_axes=(0, 0, None)))
+    forward = jax.vmap(lambda v, fx, a: f_eval(v, fx, a)[1], in_axes=(0, 0, None))
     opt = optax.adam(sc.lr)
 
     @jax.jit
@@ -281,7 +283,10 @@ def search(scn: Scenario, spec: perturb.Spec, sc: SearchConfig = SearchConfig(),
         v, fixed = split(v_all)
         if compiled_fwd is None:
             tc = time.perf_counter()
-            compiled_fwd = forward.lower(v, fixed, arrays).compile()
+            compiled_fwd = program_cache.compiled(
+                "worstcase-forward",  # evaluate_function reads these of sc
+                (content_key(scn), spec, sc.metric, sc.surrogate, sc.temperature), forward,
+                (v, fixed, arrays), jax.local_devices()[:1])
             timing["compile_s"] += time.perf_counter() - tc
             if progress:
                 print(f"compiled the forward batch ({S_} samples) in "

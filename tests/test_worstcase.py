@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxrobust import perturb, report, worstcase
+from jaxrobust import perturb, program_cache, report, worstcase
 from jaxrobust import scenario as S
 
 OVERRIDES = {"simulation": {"duration": 0.05, "dt": 1e-3, "settle_time": 0.02}}
@@ -74,6 +74,27 @@ def test_search_increases_the_metric_over_its_starts(result):
     assert score[0, 0] == pytest.approx(pool_best, rel=1e-10)
     # Random sampling ran the same number of rollouts as the search.
     assert result["random"]["n"] == result["rollouts"] == 4 + 3 * 4
+
+
+def test_a_rerun_loads_its_programs_from_disk_bit_for_bit(result, scn):
+    """The next process's search (here: this one's, its gradient program dropped) loads the
+    forward and gradient programs kept on disk (jaxrobust.program_cache) and finds the same
+    plant, bit for bit."""
+    from test_dgsm import METRIC, SPEC, N
+    sc = worstcase.SearchConfig(metric=METRIC, starts=N, corners=1, pool=4, iterations=3,
+                                lr=0.2)
+    held = dict(worstcase._GRADIENTS)
+    worstcase._GRADIENTS.clear()
+    before = dict(program_cache.STATS)
+    try:
+        again = worstcase.search(scn, SPEC, sc, progress=False)
+    finally:
+        worstcase._GRADIENTS.update(held)
+    new = {k: program_cache.STATS[k] - before.get(k, 0) for k in program_cache.STATS}
+    assert new.get("hit") == 2 and not new.get("miss") and not new.get("stored"), new
+    for k in ("metric", "score", "status"):
+        np.testing.assert_array_equal(again["history"][k], result["history"][k], err_msg=k)
+    np.testing.assert_array_equal(again["random"]["metric"], result["random"]["metric"])
 
 
 def test_outputs(result, scn, tmp_path):
