@@ -626,7 +626,7 @@ def from_columns(cols):
 
 # The scalar arithmetic of the helpers below, as the primitive itself wherever jnp's operator
 # would only check its operands and forward them: two values of one dtype and shape, or a
-# float64 scalar and a Python float (weakly typed, as jnp makes it). The same equations
+# float64 scalar and a Python float (weakly typed, as jnp makes it). The same equation
 # enters the jaxpr, without jnp's wrapper around it (a ``jit`` of its own, entered and left
 # per operation: ~8,500 of the ~12,400 in tracing the Monte Carlo program were these
 # helpers'). Anything else (other dtypes, broadcasting, float32 with Python floats) goes
@@ -757,7 +757,7 @@ def cross3(a, b):
 def rotate3(R, x):
     """``R x`` for ``R`` as column 3-tuples: ``x0 R[:, 0] + x1 R[:, 1] + x2 R[:, 2]``."""
     X, Y, Z = R
-    return tuple(add(add(mul(X[i], x[0]), mul(Y[i], x[1])), mul(Z[i], x[2])) for i in range(3))
+    return tuple(dot3((X[i], Y[i], Z[i]), x) for i in range(3))
 
 
 def sym3(A):

@@ -125,9 +125,6 @@ def _render(x) -> str:
 
 
 def _aval(x):
-    if isinstance(x, jax.sharding.Mesh):
-        return (f"mesh:{x.axis_names}:{x.devices.shape}:"
-                f"{_render([d for d in x.devices.flat])}")
     if isinstance(x, jax.ShapeDtypeStruct):
         return x
     return jax.ShapeDtypeStruct(np.shape(x), jax.dtypes.result_type(x),
@@ -170,6 +167,13 @@ def _environment() -> str:
     return "|".join([f"jax {jax.__version__}", f"jaxlib {jaxlib.__version__}",
                      f"source {source_digest()}", f"XLA_FLAGS {os.environ.get('XLA_FLAGS', '')}",
                      f"cpu {_host_cpu()}", repr(config)])
+
+
+def signature(args) -> tuple:
+    """``args``' tree structure and its leaves' shapes and dtypes: the in-process key of a
+    program built for arguments like these (its compiled form accepts no others)."""
+    leaves, tree = jax.tree_util.tree_flatten(args)
+    return tree, tuple((np.shape(x), str(jax.dtypes.result_type(x))) for x in leaves)
 
 
 def folder() -> Path | None:
@@ -261,17 +265,17 @@ def load(e: Entry | None, devices):
 
 
 def compile_and_keep(e: Entry | None, lowered, compiler_options=None):
-    """``lowered.compile(compiler_options)``, kept at ``e`` (:func:`store`) unless JAX's
+    """``lowered.compile(compiler_options)``, kept at ``e`` (:func:`_store`) unless JAX's
     persistent cache supplied it (see ``_THREAD``)."""
     before = getattr(_THREAD, "jax_hits", 0)
     compiled = lowered.compile(compiler_options=compiler_options)
     if e is not None and getattr(_THREAD, "jax_hits", 0) != before:
         STATS["from_jax_cache"] += 1
         return compiled
-    return store(e, compiled)
+    return _store(e, compiled)
 
 
-def store(e: Entry | None, compiled):
+def _store(e: Entry | None, compiled):
     """Keep ``compiled`` at ``e`` (written to a temporary file, then renamed: a reader
     never sees half a file); returns ``compiled``. Only for a program compiled in this
     process (:func:`compile_and_keep`). A program that cannot be serialised, or a folder that
@@ -302,13 +306,12 @@ def store(e: Entry | None, compiled):
     return compiled
 
 
-def compiled(what: str, key, fun, args, devices, compiler_options=None, **jit_kwargs):
-    """``jax.jit(fun, **jit_kwargs).lower(*args).compile(compiler_options)``, or the program
-    kept from an earlier run under the same key (:func:`entry`); kept for the next run when
-    compiled."""
+def compiled(what: str, key, fun, args, devices, compiler_options=None):
+    """``jax.jit(fun).lower(*args).compile(compiler_options)``, or the program kept from an
+    earlier run under the same key (:func:`entry`); kept for the next run when compiled."""
     e = entry(what, key, args, devices, compiler_options)
     program = load(e, devices)
     if program is None:
-        lowered = jax.jit(named(fun, e), **jit_kwargs).lower(*args)
+        lowered = jax.jit(named(fun, e)).lower(*args)
         program = compile_and_keep(e, lowered, compiler_options)
     return program

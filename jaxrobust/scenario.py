@@ -176,8 +176,7 @@ def _start_search(model: Robot, p0, phi0, q_guess, position_only: bool):
     argument shapes and task kind, and kept on disk for the next process
     (:mod:`jaxrobust.program_cache`: a rerun's trace and lowering, 1.1 s, skipped)."""
     args = (model, p0, phi0, q_guess)
-    leaves, tree = jax.tree_util.tree_flatten(args)
-    key = (position_only, tree, tuple((np.shape(x), str(jnp.result_type(x))) for x in leaves))
+    key = (position_only, program_cache.signature(args))
     if key not in _START_PROGRAMS:
         f = functools.partial(_start_search_body, position_only=position_only)
         _START_PROGRAMS[key] = program_cache.compiled(

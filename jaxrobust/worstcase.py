@@ -213,10 +213,8 @@ def gradient_program(scn: Scenario, spec: perturb.Spec, sc: SearchConfig, u, fix
     checkpointed) for a batch shaped as ``u, fixed`` (``arrays``: the scenario's, a
     run-time argument). One per scenario content, perturbation, metric and surrogate, and
     batch shape: :func:`search` and :func:`jaxrobust.dgsm.gradients` share it."""
-    leaves = jax.tree_util.tree_leaves((u, fixed, arrays))
     key = (content_key(scn), spec, sc.metric, sc.surrogate, sc.temperature,
-           jax.tree_util.tree_structure((u, fixed, arrays)),
-           tuple((np.shape(x), str(jnp.result_type(x))) for x in leaves))
+           program_cache.signature((u, fixed, arrays)))
     if key not in _GRADIENTS:
         c, h = box(spec, scn.model, scn.disturbance.amplitude.shape[1], scn.init.q.dtype)
         f, _ = evaluate_function(scn, spec, sc, checkpoint=True)
