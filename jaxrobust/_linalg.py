@@ -313,7 +313,7 @@ def small_call(f, *, reverse: bool = False, name: str = "region"):
     """
     if jax.default_backend() != "cpu":
         return f()
-    closed, shapes = jax.make_jaxpr(f, return_shape=True)()  # traced once
+    closed, shapes = jax.make_jaxpr(_with_region_unit(f), return_shape=True)()  # traced once
     jaxpr = closed.jaxpr
     if not _small_call_ok(jaxpr):
         return f()
@@ -340,6 +340,24 @@ def small_call(f, *, reverse: bool = False, name: str = "region"):
             operands = [_cotangent_tagged(c) if _differentiable(c) else c for c in operands]
         out = _tagged_call(region, operands, is_computed)
     return jax.tree.unflatten(jax.tree.structure(shapes), out)
+
+
+def _with_region_unit(f):
+    """``f`` traced with the runtime unit, if any, seen as a region's (:class:`_RegionUnit`:
+    :func:`materialize`'s divisions inside the region cost nothing at run time)."""
+    units = _units()
+    if not units:
+        return f
+    top = units[-1]
+    frame = _RegionUnit(top.one if isinstance(top, _RegionUnit) else top)
+
+    def traced():
+        units.append(frame)
+        try:
+            return f()
+        finally:
+            units.pop()
+    return traced
 
 
 def _replay(jaxpr, values):
@@ -517,11 +535,19 @@ def materialize(tree):
     divisor cannot be folded away and the identity is exact for every input: inside
     :func:`runtime_unit` it is that context's runtime one; elsewhere
     ``where(x == x, 1, 2)`` (``x == x`` is false only for NaN, and NaN / 2 is NaN).
-    About 0.5 ns per element (batch 4096), far less than the recomputation it saves.
+
+    Inside a :func:`small_call` the division costs nothing at run time: the region
+    divides by its unit rebuilt from the unit's bits (:func:`_folded_one`), a one that
+    XLA's passes do not see through (so the division, and with it the fusion decision,
+    stays) and LLVM does, within the region's one function (so ``x / 1.0`` is ``x``
+    and no ``vdivpd`` is emitted). Measured: the Monte Carlo program's machine code
+    lost ~1,700 of its ~2,200 divisions and ran ~10 % faster, its outputs bit for bit
+    the same (``benchmarks/RESULTS.md``, session 31). Elsewhere each division is a
+    real one, ~0.5 ns per element.
     """
     units = _units()
     if units:
-        one = units[-1]
+        one = _unit_here(units)
 
         def div(x):
             if getattr(x, "dtype", None) == one.dtype and getattr(x, "shape", None) == ():
@@ -536,6 +562,61 @@ def _divide_by_one(x):
     if isinstance(x, float):  # a constant (of a concrete geometry): nothing to keep
         return x
     return x / jnp.where(x == x, 1.0, 2.0).astype(x.dtype)
+
+
+class _RegionUnit:
+    """The runtime unit as a :func:`small_call`'s region sees it (on the units' stack while
+    the region is traced): ``one`` the context's unit, ``folded`` its
+    :func:`_folded_one` built once per trace (``trace``) that reads it, so that every
+    division of the region shares one divisor. (XLA rewrites a division by a broadcast
+    scalar that nothing else reads into a product by its reciprocal, a cheap op it then
+    copies into every consumer: the barrier would be lost.)"""
+
+    __slots__ = ("one", "trace", "folded")
+
+    def __init__(self, one):
+        self.one, self.trace, self.folded = one, None, None
+
+
+def _unit_here(units):
+    top = units[-1]
+    if not isinstance(top, _RegionUnit):
+        return top
+    trace = _current_trace()
+    if trace is None:  # this JAX hides its trace context: one divisor per call
+        return _folded_one(top.one)
+    if top.folded is None or top.trace is not trace:
+        top.trace, top.folded = trace, _folded_one(top.one)
+    return top.folded
+
+
+def _current_trace():
+    try:
+        from jax._src import core
+        return core.trace_ctx.trace
+    except (ImportError, AttributeError):
+        return None
+
+
+_ONE_BITS = {np.dtype(np.float64): (np.int64, 0x3FF0000000000000),
+             np.dtype(np.float32): (np.int32, 0x3F800000),
+             np.dtype(np.float16): (np.int16, 0x3C00)}
+
+
+def _folded_one(one):
+    """``one`` (a runtime 1) rebuilt as ``(b & ~b) | bits(1.0)`` of its bits ``b``: exactly
+    1.0 whatever ``b``. XLA's simplifier leaves ``b & ~b`` alone, so the value stays a
+    runtime one to its fusion passes; LLVM's folds it to 0, and then ``x / 1.0`` to ``x``.
+    (``b ^ b`` and ``b - b`` XLA folds itself.) A dtype without a bit pattern here keeps
+    ``one``."""
+    pattern = _ONE_BITS.get(np.dtype(one.dtype))
+    if pattern is None:
+        return one
+    itype, bits = pattern
+    b = jax.lax.bitcast_convert_type(one, itype)
+    z = jax.lax.bitwise_or(jax.lax.bitwise_and(b, jax.lax.bitwise_not(b)),
+                           jnp.asarray(bits, itype))
+    return jax.lax.bitcast_convert_type(z, one.dtype)
 
 
 # Cody-Waite reduction by pi/2 and the minimax kernels of fdlibm's k_sin.c / k_cos.c

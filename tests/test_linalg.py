@@ -1,5 +1,7 @@
 """Small dense linear algebra of ``jaxrobust._linalg`` against NumPy's LAPACK."""
 
+import re
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -115,6 +117,45 @@ def test_materialize_is_the_identity_and_stays_a_division():
     assert " divide(" in hlo, hlo
     g_t, g_v = jax.grad(lambda t, v: inside(t, v, lambda v: v * v), argnums=(0, 1))(0.25, 1.5)
     assert float(g_t) == 0.0 and float(g_v) == 3.0
+
+
+@pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
+def test_materialize_in_a_small_call_keeps_the_barrier_and_emits_no_division(dtype, tmp_path):
+    """Inside a small call, ``materialize`` divides by the region's unit rebuilt from its
+    bits: the compiled program still holds the divisions (the fused producers are not
+    copied into their consumers: one sine, one cosine), the region's optimised LLVM IR
+    holds none, and the values are the region's bit for bit (zeros' signs, infinities,
+    NaN), its gradient the region's to round-off (XLA fuses the two differently). Fails
+    if XLA starts folding the rebuilt one (the divisions go, the producers are copied),
+    or LLVM stops (an ``fdiv`` stays)."""
+    x = jnp.asarray([1.5, -0.0, 0.0, np.inf, -np.inf, np.nan, 1e-30, -3e30] * 4, dtype)
+
+    def region_of(v):
+        m = la.materialize(jnp.sin(v) * v + v * v)
+        w = la.materialize(jnp.cos(v) * m)
+        return m * w + m, w * m - v
+
+    def f(t, v):
+        with la.runtime_unit(la.unit_of(t)):
+            return la.small_call(lambda: region_of(v), name="kept")
+
+    mapped = jax.jit(jax.vmap(f, in_axes=(None, 0)))
+    c = mapped.lower(jnp.asarray(0.25, dtype), x).compile(
+        compiler_options={"xla_dump_to": str(tmp_path)})
+    hlo = c.as_text()
+    assert hlo.count(" divide(") >= 2 and hlo.count(" sine(") == 1, hlo
+    assert hlo.count(" cosine(") == 1, hlo
+    ir = [p for p in tmp_path.iterdir() if "kept" in p.name and p.name.endswith("ir-with-opt.ll")]
+    assert ir, sorted(p.name for p in tmp_path.iterdir())
+    assert not any(re.search(r"\bfdiv\b", p.read_text()) for p in ir)
+    bits = lambda a: np.asarray(a).view(np.int64 if dtype == jnp.float64 else np.int32)
+    want = jax.jit(jax.vmap(region_of))(x)
+    for got, ref in zip(mapped(jnp.asarray(0.25, dtype), x), want, strict=True):
+        np.testing.assert_array_equal(bits(got), bits(ref))
+    d = lambda g: jax.grad(lambda v: jnp.sum(g(v)[0] + g(v)[1]))(jnp.asarray([0.3, 1.1], dtype))
+    t = jnp.asarray(0.25, dtype)
+    np.testing.assert_allclose(d(lambda v: jax.vmap(f, in_axes=(None, 0))(t, v)),
+                               d(jax.vmap(region_of)), rtol=8 * float(jnp.finfo(dtype).eps))
 
 
 def test_small_call_tags_a_region_once_and_leaves_out_what_its_emitter_lacks():
