@@ -56,13 +56,32 @@ def computations(hlo: str) -> dict:
 def arith(lines) -> int:
     """Arithmetic instructions on batch vectors: a scalar one (``f64[]``: the nominal
     model's parameters, shared by the batch, prepared inside a region) runs once per
-    call, not once per sample, and is not counted."""
-    n = 0
+    call, not once per sample, and is not counted; nor is a division by the broadcast
+    bitcast of an integer scalar, ``materialize``'s division by the region's folded one
+    (``_linalg._folded_one``), which LLVM removes (no instruction is emitted)."""
+    defs = {}
     for line in lines:
-        m = re.search(r"= (\S+) ([a-z][\w-]*)\(", line)
-        if m and m.group(2) in ARITH and not re.match(r"\w+\[\]", m.group(1)):
-            n += 1
+        m = re.match(r"\s*(?:ROOT )?%([\w.\-]+) = (\S+) ([a-z][\w-]*)\((.*?)\)", line)
+        if m:
+            defs[m.group(1)] = (m.group(2), m.group(3), m.group(4))
+    n = 0
+    for shape, op, args in defs.values():
+        if op not in ARITH or re.match(r"\w+\[\]", shape):
+            continue
+        if op == "divide" and _by_folded_one(defs, args):
+            continue
+        n += 1
     return n
+
+
+def _by_folded_one(defs, args) -> bool:
+    ops = [a.strip().lstrip("%") for a in args.split(",")]
+    b = defs.get(ops[1]) if len(ops) == 2 else None
+    if b is None or b[1] != "broadcast":
+        return False
+    src = defs.get(b[2].split(",")[0].strip().lstrip("%"))
+    return (src is not None and src[1] == "bitcast-convert" and re.match(r"f\d+\[\]", src[0])
+            is not None)
 
 
 def called(comps, name, seen=None, branches=True):
