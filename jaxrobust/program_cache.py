@@ -160,10 +160,19 @@ def _host_cpu() -> str:
     return "|".join(parts)
 
 
+# jax.config settings that only change what JAX logs or how it reports an error, never a
+# program: a kept program is found again with them changed (a rerun with
+# JAX_LOG_COMPILES=1 otherwise traced and compiled everything anew).
+_NOT_IN_KEY = frozenset(("jax_log_compiles", "jax_explain_cache_misses", "jax_logging_level",
+                         "jax_debug_log_modules", "jax_log_checkpoint_residuals",
+                         "jax_traceback_filtering", "jax_tracer_error_num_traceback_frames",
+                         "jax_compiler_detailed_logging_min_ops"))
+
+
 def _environment() -> str:
     import jaxlib
 
-    config = sorted((k, repr(v)) for k, v in jax.config.values.items())
+    config = sorted((k, repr(v)) for k, v in jax.config.values.items() if k not in _NOT_IN_KEY)
     return "|".join([f"jax {jax.__version__}", f"jaxlib {jaxlib.__version__}",
                      f"source {source_digest()}", f"XLA_FLAGS {os.environ.get('XLA_FLAGS', '')}",
                      f"cpu {_host_cpu()}", repr(config)])

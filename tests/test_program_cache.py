@@ -92,6 +92,8 @@ def test_everything_that_shapes_a_program_is_in_its_key(kept, monkeypatch):
         paths.add(e.path)
     assert len(paths) == len(variants) + 1
     assert pc.entry("t", ("key", 0.1), args, _dev()) == base                # deterministic
+    with jax.log_compiles(True):                                           # logging only
+        assert pc.entry("t", ("key", 0.1), args, _dev()) == base
     # A key part that cannot be rendered exactly: not kept, but still compiled.
     assert pc.entry("t", ("key", object()), args, _dev()) is None
     out = pc.compiled("t", object(), _program(1.0), args, _dev())
