@@ -131,8 +131,6 @@ def test_kept_only_beside_jax_compilation_cache():
         jax.config.update("jax_compilation_cache_dir", base)
 
 
-
-
 def test_programs_from_jax_cache_are_never_kept(tmp_path):
     """jaxlib 0.10.2 serialises an executable that JAX loaded from its persistent cache
     without some of its functions (it loads, then fails when run "NOT_FOUND: Function ...
