@@ -53,7 +53,13 @@ def write_npz(path, arrays: dict, compress: bool = True) -> Path:
 
 def write_csv(path, columns: dict) -> Path:
     """Columns of equal length ``name -> (N,)`` as a CSV table with a header row (floats
-    to 10 significant digits; formatted column by column, as Python values)."""
+    to 10 significant digits; formatted column by column, as Python values).
+
+    A table of numbers (the Monte Carlo's ``samples.csv``) is formatted a row at a time by
+    one ``%`` of a row format, the same text as :mod:`csv`'s writer makes of the values
+    (``"%.10g" % v`` is ``f"{v:.10g}"``; numbers need no quoting) in less than half the
+    time: 0.41 -> 0.18 s for 4160 samples x 106 columns (``benchmarks/RESULTS.md``, session
+    32). Any other column (text, objects) goes through the writer, which quotes as needed."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     names = list(columns)
@@ -61,12 +67,17 @@ def write_csv(path, columns: dict) -> Path:
     if len({len(c) for c in cols}) > 1:
         raise ValueError("columns of unequal length: "
                          f"{ {k: len(c) for k, c in zip(names, cols, strict=True)} }")
-    text = [[f"{v:.10g}" for v in c.tolist()] if np.issubdtype(c.dtype, np.floating)
-            else [str(v) for v in c.tolist()] for c in cols]
     with open(path, "w", newline="") as fh:
-        w = csv.writer(fh)
+        w = csv.writer(fh)  # lines end in "\r\n", as the writer ends them
         w.writerow(names)
-        w.writerows(zip(*text, strict=True))
+        if all(c.dtype.kind in "biuf" for c in cols):
+            fmt = ",".join("%.10g" if c.dtype.kind == "f" else "%s" for c in cols) + "\r\n"
+            rows = zip(*(c.tolist() for c in cols), strict=True)
+            fh.write("".join(fmt % row for row in rows))
+        else:
+            text = [[f"{v:.10g}" for v in c.tolist()] if np.issubdtype(c.dtype, np.floating)
+                    else [str(v) for v in c.tolist()] for c in cols]
+            w.writerows(zip(*text, strict=True))
     return path
 
 

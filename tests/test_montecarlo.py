@@ -197,6 +197,34 @@ def test_analysis_and_report(scn, spec, tmp_path):
     assert "mass_L1" not in header
 
 
+def test_csv_is_the_csv_modules_text_of_the_values(tmp_path):
+    """``io.write_csv``'s row-format path for numbers writes what :mod:`csv`'s writer writes
+    of the values formatted one by one (``f"{v:.10g}"`` for floats, ``str`` otherwise),
+    byte for byte; a text column goes through the writer and is quoted where needed."""
+    import csv
+    rng = np.random.default_rng(0)
+    cols = {"index": np.arange(7), "status": np.array([0, 1, 2, 0, 4, 0, 8], np.int32),
+            "x": np.array([1.0, -0.0, np.nan, np.inf, -np.inf, 1e-300, 123456789.0123]),
+            "y": rng.normal(size=7), "f32": rng.normal(size=7).astype(np.float32),
+            "flag": np.arange(7) % 2 == 0, "u8": np.arange(7, dtype=np.uint8)}
+
+    def by_the_writer(path, columns):
+        with open(path, "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(list(columns))
+            w.writerows(zip(*([f"{v:.10g}" for v in np.asarray(c).tolist()]
+                              if np.asarray(c).dtype.kind == "f" else
+                              [str(v) for v in np.asarray(c).tolist()]
+                              for c in columns.values()), strict=True))
+        return path.read_bytes()
+
+    for table in (cols, {k: v[:0] for k, v in cols.items()},
+                  {"name": np.array(["a,b", 'say "x"', "c"]), "v": np.array([0.5, 2.0, 3.0])}):
+        got = io.write_csv(tmp_path / "got.csv", table).read_bytes()
+        assert got == by_the_writer(tmp_path / "want.csv", table)
+    assert b'"a,b"' in got and got.endswith(b"\r\n")
+
+
 def test_diverged_samples_are_data_not_errors(scn, spec, tmp_path):
     # Absurd feedback gains (traced arrays: the compiled batch is reused) blow the loop up.
     from dataclasses import replace
