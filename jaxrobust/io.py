@@ -57,9 +57,10 @@ def write_csv(path, columns: dict) -> Path:
 
     A table of numbers (the Monte Carlo's ``samples.csv``) is formatted a row at a time by
     one ``%`` of a row format, the same text as :mod:`csv`'s writer makes of the values
-    (``"%.10g" % v`` is ``f"{v:.10g}"``; numbers need no quoting) in less than half the
-    time: 0.41 -> 0.18 s for 4160 samples x 106 columns (``benchmarks/RESULTS.md``, session
-    32). Any other column (text, objects) goes through the writer, which quotes as needed."""
+    (``"%.10g" % v`` is ``f"{v:.10g}"``; numbers need no quoting) in half the time: 0.25
+    -> 0.13 s for 4160 samples x 106 columns, side by side (``benchmarks/RESULTS.md``,
+    session 32). Any other column (text, objects) goes through the writer, which quotes
+    as needed."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     names = list(columns)
