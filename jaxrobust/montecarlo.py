@@ -392,6 +392,29 @@ class Progress:
             self.bar.close()
 
 
+VECTOR_LANES = 8  # float64 per pass of LLVM's vectorised loop body on AVX2 (4 wide, 2 interleaved)
+
+
+def chunk_size(n_samples: int, chunk: int, devices: int, processes: int = 1) -> int:
+    """The samples per compiled batch of a run of ``n_samples`` with ``--chunk`` ``chunk``
+    on ``devices`` local devices (``processes`` in a job): at most ``chunk``, divisible by
+    the device count, the samples split evenly over the chunks (and every process of a job
+    gets work), so the last chunk is not padded to full size (4160 samples in chunks of
+    2048 would compute 6144). Past 64 samples per device, each device's share is rounded up
+    to whole :data:`VECTOR_LANES` where ``chunk`` allows: every fused loop of the program
+    then runs its vector body alone, with no scalar remainder (4160 samples on two devices:
+    chunks of 1392, not 1388, 0.4 % more samples computed, the padding dropped; the
+    program's optimised IR ~20 % shorter and ~2.5 % less time per sample,
+    ``benchmarks/RESULTS.md``, session 32)."""
+    chunk = max(devices, (chunk // devices) * devices)  # divisible by the device count
+    n_chunks = max(-(-n_samples // chunk), processes)
+    per = -(-n_samples // (n_chunks * devices))  # samples per device and chunk
+    if per >= 8 * VECTOR_LANES:
+        whole = -(-per // VECTOR_LANES) * VECTOR_LANES
+        per = whole if whole * devices <= chunk else per
+    return min(chunk, per * devices)
+
+
 def run(scn: S.Scenario, spec: perturb.Spec, n_samples: int, seed: int, out, *,
         chunk: int = 128, resume: bool = False, progress: bool = True, devices=None,
         wait_timeout: float = 600.0,
@@ -428,12 +451,7 @@ def run(scn: S.Scenario, spec: perturb.Spec, n_samples: int, seed: int, out, *,
     devices = list(jax.local_devices() if devices is None else devices)
     nd = len(devices)
     pid, pcount = jax.process_index(), jax.process_count()
-    chunk = max(nd, (chunk // nd) * nd)  # divisible by the device count
-    # The samples split evenly over the chunks (and every process of a job gets work):
-    # the last chunk is not padded to full size (4160 samples in chunks of 2048 would
-    # compute 6144), chunks stay divisible by the device count.
-    n_chunks = max(-(-n_samples // chunk), pcount)
-    chunk = min(chunk, -(-n_samples // (n_chunks * nd)) * nd)
+    chunk = chunk_size(n_samples, chunk, nd, pcount)
     cfg = mc_rollout_config(scn)
     manifest = _manifest(scn, spec, n_samples, seed, chunk, cfg)
     multi = pcount > 1

@@ -197,6 +197,28 @@ def test_analysis_and_report(scn, spec, tmp_path):
     assert "mass_L1" not in header
 
 
+def test_chunks_split_the_samples_evenly_in_whole_vector_loops():
+    # (samples, --chunk, devices, processes) -> samples per compiled batch
+    cases = {(4160, 1536, 2, 1): 1392, (4096, 1536, 2, 1): 1376, (1000, 1536, 2, 1): 1008,
+             (1000, 1000, 2, 1): 1000, (1024, 1536, 2, 1): 1024, (64, 1536, 2, 1): 64,
+             (6, 4, 1, 1): 3, (6, 8, 2, 1): 6, (100, 1536, 2, 1): 100, (5, 4, 2, 1): 4,
+             (4160, 1536, 2, 3): 1392, (200, 1536, 1, 4): 50, (520, 1536, 1, 4): 136}
+    for (n, chunk, nd, procs), want in cases.items():
+        got = montecarlo.chunk_size(n, chunk, nd, procs)
+        assert got == want, (n, chunk, nd, procs, got)
+    for n in range(1, 5000, 37):
+        for chunk in (1, 7, 64, 1000, 1536):
+            for nd in (1, 2, 3):
+                c = montecarlo.chunk_size(n, chunk, nd)
+                per, n_chunks = c // nd, -(-n // c)
+                assert c % nd == 0 and c <= max(chunk, nd)
+                assert n_chunks == max(-(-n // max(nd, chunk // nd * nd)), 1)  # as few chunks
+                assert n_chunks * c - n < n_chunks * nd * montecarlo.VECTOR_LANES  # little padding
+                lanes = montecarlo.VECTOR_LANES
+                if per >= 8 * lanes and per + lanes <= chunk // nd:
+                    assert per % lanes == 0
+
+
 def test_csv_is_the_csv_modules_text_of_the_values(tmp_path):
     """``io.write_csv``'s row-format path for numbers writes what :mod:`csv`'s writer writes
     of the values formatted one by one (``f"{v:.10g}"`` for floats, ``str`` otherwise),
