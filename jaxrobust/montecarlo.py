@@ -26,8 +26,9 @@ Engine (:func:`run`):
   disk (or later ``jaxrobust merge`` / ``jaxrobust montecarlo --resume``);
 * every finished chunk is written to ``OUT/chunks/`` at once (a temporary file
   renamed into place); ``resume=True`` skips the complete chunks already there (the
-  run's manifest must match), so an interrupted run loses no finished sample; a
-  diverged sample is a status bit, never an error.
+  run's manifest must match; its chunk layout is kept, whatever ``chunk`` says now), so
+  an interrupted run loses no finished sample; a diverged sample is a status bit, never
+  an error.
 
 Reproducibility: sample ``i`` is a pure function of ``(seed, i)``. Its draws come from
 a program of their own (:func:`draws`), always of the same block of samples on one
@@ -415,6 +416,18 @@ def chunk_size(n_samples: int, chunk: int, devices: int, processes: int = 1) -> 
     return min(chunk, per * devices)
 
 
+def _resumed_chunk(out: Path, chunk: int, devices: int) -> int:
+    """The chunk of the run already in ``out``, where there is one that ``devices`` divide,
+    else ``chunk``: a resumed run keeps its folder's chunk layout whatever ``--chunk`` or
+    :func:`chunk_size` picks now (a sample's results are the same whatever the chunking),
+    so a run interrupted under other chunk settings continues where it stopped."""
+    try:
+        old = json.loads((out / "manifest.json").read_text())["chunk"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return chunk
+    return old if type(old) is int and old >= devices and old % devices == 0 else chunk
+
+
 def run(scn: S.Scenario, spec: perturb.Spec, n_samples: int, seed: int, out, *,
         chunk: int = 128, resume: bool = False, progress: bool = True, devices=None,
         wait_timeout: float = 600.0,
@@ -452,6 +465,8 @@ def run(scn: S.Scenario, spec: perturb.Spec, n_samples: int, seed: int, out, *,
     nd = len(devices)
     pid, pcount = jax.process_index(), jax.process_count()
     chunk = chunk_size(n_samples, chunk, nd, pcount)
+    if resume:
+        chunk = _resumed_chunk(out, chunk, nd)
     cfg = mc_rollout_config(scn)
     manifest = _manifest(scn, spec, n_samples, seed, chunk, cfg)
     multi = pcount > 1

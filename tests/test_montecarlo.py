@@ -93,6 +93,15 @@ def test_run_resume_and_two_devices_draw_the_same_samples(scn, spec, tmp_path):
     # --resume with other settings is refused.
     with pytest.raises(S.ConfigError, match="other settings"):
         montecarlo.run(scn, spec, 6, 12, out, chunk=4, resume=True, progress=False)
+    # ... but not for another --chunk: the folder's chunks are kept (a sample's results do
+    # not depend on its chunk), so a run interrupted under other chunk settings (or another
+    # version's montecarlo.chunk_size) goes on where it stopped.
+    (out / "chunks" / "chunk_00001.npz").unlink()
+    data3, timing3, _ = montecarlo.run(scn, spec, 6, 11, out, chunk=6, resume=True,
+                                       progress=False)
+    assert timing3["samples_run"] == 3 and first.stat().st_mtime_ns == mtime
+    for k in data:
+        np.testing.assert_array_equal(data[k], data3[k], err_msg=k)
 
     # The same seed on two forced host devices, chunked otherwise, with the commands' LLVM
     # options for the small calls (xla_setup.LLVM_OPTIONS): the same samples.
