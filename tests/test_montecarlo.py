@@ -80,28 +80,28 @@ def test_run_resume_and_two_devices_draw_the_same_samples(scn, spec, tmp_path):
     # A second run without --resume refuses to overwrite.
     with pytest.raises(S.ConfigError, match="resume"):
         montecarlo.run(scn, spec, 6, 11, out, chunk=4, progress=False)
-    # Interrupted run: the second chunk is lost; --resume recomputes only that one.
     first = out / "chunks" / "chunk_00000.npz"
     mtime = first.stat().st_mtime_ns
-    (out / "chunks" / "chunk_00001.npz").unlink()
-    data2, timing2, _ = montecarlo.run(scn, spec, 6, 11, out, chunk=4, resume=True,
-                                       progress=False)
-    # 6 samples in chunks of at most 4, split evenly: two chunks of 3.
-    assert timing2["samples_run"] == 3 and first.stat().st_mtime_ns == mtime
-    for k in data:
-        np.testing.assert_array_equal(data[k], data2[k], err_msg=k)
+
+    def resumed_after_losing_chunk_1(chunk):
+        (out / "chunks" / "chunk_00001.npz").unlink()
+        again, timing, _ = montecarlo.run(scn, spec, 6, 11, out, chunk=chunk, resume=True,
+                                          progress=False)
+        # 6 samples in chunks of at most 4, split evenly: two chunks of 3; only the lost one
+        # is computed again.
+        assert timing["samples_run"] == 3 and first.stat().st_mtime_ns == mtime
+        for k in data:
+            np.testing.assert_array_equal(data[k], again[k], err_msg=k)
+
+    # Interrupted run: the second chunk is lost; --resume recomputes only that one.
+    resumed_after_losing_chunk_1(4)
     # --resume with other settings is refused.
     with pytest.raises(S.ConfigError, match="other settings"):
         montecarlo.run(scn, spec, 6, 12, out, chunk=4, resume=True, progress=False)
     # ... but not for another --chunk: the folder's chunks are kept (a sample's results do
     # not depend on its chunk), so a run interrupted under other chunk settings (or another
     # version's montecarlo.chunk_size) goes on where it stopped.
-    (out / "chunks" / "chunk_00001.npz").unlink()
-    data3, timing3, _ = montecarlo.run(scn, spec, 6, 11, out, chunk=6, resume=True,
-                                       progress=False)
-    assert timing3["samples_run"] == 3 and first.stat().st_mtime_ns == mtime
-    for k in data:
-        np.testing.assert_array_equal(data[k], data3[k], err_msg=k)
+    resumed_after_losing_chunk_1(6)
 
     # The same seed on two forced host devices, chunked otherwise, with the commands' LLVM
     # options for the small calls (xla_setup.LLVM_OPTIONS): the same samples.
