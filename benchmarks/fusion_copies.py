@@ -54,6 +54,17 @@ def _regions(comps) -> dict:
     return out
 
 
+def _region_computations(comps, fused: bool):
+    """``(region name, computation)`` for every computation a small call's region reaches,
+    or only its fused computations (``fused``: after XLA's fusion pass)."""
+    import pieces
+
+    for r, name in _regions(comps).items():
+        for c in pieces.called(comps, r) | {r}:
+            if c in comps and (c.startswith("fused") or not fused):
+                yield name, c
+
+
 def _batch_vector(shape: str, batch: int) -> bool:
     return re.search(rf"[\[,]{batch}[\],]", shape) is not None
 
@@ -67,24 +78,21 @@ def region_stats(text: str, fused: bool, batch: int) -> dict:
 
     comps = pieces.computations(text)
     out: dict[str, dict] = {}
-    for r, name in _regions(comps).items():
+    for name, c in _region_computations(comps, fused):
         row = out.setdefault(name, dict(ops=0, loops=0, loads=0, stores=0))
-        for c in pieces.called(comps, r) | {r}:
-            if c not in comps or (fused and not c.startswith("fused")):
+        row["ops"] += pieces.arith(comps[c])
+        if not fused:
+            continue
+        row["loops"] += 1
+        for line in comps[c]:
+            m = re.match(r"\s*(ROOT )?%[\w.\-]+ = (\([^=]*\)|\S+) ([a-z][\w-]*)\(", line)
+            if not m:
                 continue
-            row["ops"] += pieces.arith(comps[c])
-            if not fused:
-                continue
-            row["loops"] += 1
-            for line in comps[c]:
-                m = re.match(r"\s*(ROOT )?%[\w.\-]+ = (\([^=]*\)|\S+) ([a-z][\w-]*)\(", line)
-                if not m:
-                    continue
-                if m.group(3) == "parameter" and _batch_vector(m.group(2), batch):
-                    row["loads"] += 1
-                if m.group(1):  # the loop's output(s)
-                    row["stores"] += sum(_batch_vector(x, batch)
-                                         for x in re.findall(r"\w+\[[\d,]*\]", m.group(2)))
+            if m.group(3) == "parameter" and _batch_vector(m.group(2), batch):
+                row["loads"] += 1
+            if m.group(1):  # the loop's output(s)
+                row["stores"] += sum(_batch_vector(x, batch)
+                                     for x in re.findall(r"\w+\[[\d,]*\]", m.group(2)))
     if not fused:
         for row in out.values():
             del row["loops"], row["loads"], row["stores"]
@@ -100,20 +108,16 @@ def site_ops(text: str, fused: bool, batch: int) -> dict:
     comps = pieces.computations(text)
     frames = _stack_frames(text)
     out: dict = {}
-    for r, name in _regions(comps).items():
-        for c in pieces.called(comps, r) | {r}:
-            if c not in comps or (fused and not c.startswith("fused")):
+    for name, c in _region_computations(comps, fused):
+        for line in comps[c]:
+            m = re.match(r"\s*(?:ROOT )?%[\w.\-]+ = (\S+) ([a-z][\w-]*)\(", line)
+            if not m or m.group(2) not in pieces.ARITH or not _batch_vector(m.group(1), batch):
                 continue
-            for line in comps[c]:
-                m = re.match(r"\s*(?:ROOT )?%[\w.\-]+ = (\S+) ([a-z][\w-]*)\(", line)
-                if not m or m.group(2) not in pieces.ARITH or not _batch_vector(m.group(1),
-                                                                                 batch):
-                    continue
-                site = re.search(r'SITE=([^/"]+)', line)
-                frame = re.search(r"stack_frame_id=(\d+)", line)
-                key = (name, site.group(1) if site else
-                       frames.get(int(frame.group(1)), "?") if frame else "?")
-                out[key] = out.get(key, 0) + 1
+            site = re.search(r'SITE=([^/"]+)', line)
+            frame = re.search(r"stack_frame_id=(\d+)", line)
+            key = (name, site.group(1) if site else
+                   frames.get(int(frame.group(1)), "?") if frame else "?")
+            out[key] = out.get(key, 0) + 1
     return out
 
 
@@ -224,7 +228,7 @@ def main():
               f"{r['loops']:,} | {r['loads']:,} | {r['stores']:,} |")
     if args.sites:
         sb, sa = site_ops(text_b, False, args.batch), site_ops(text_a, True, args.batch)
-        top = sorted(set(sa) | set(sb), key=lambda k: sb.get(k, 0) - sa.get(k, 0))[:args.sites]
+        top = sorted(set(sa) | set(sb), key=lambda k: (sb.get(k, 0) - sa.get(k, 0), k))[:args.sites]
         result["sites"] = [dict(region=k[0], site=k[1], before=sb.get(k, 0), after=sa.get(k, 0))
                            for k in top]
         print("\n| region | source site | ops before fusion | after | copied |")

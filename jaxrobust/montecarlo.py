@@ -422,8 +422,8 @@ def _resumed_chunk(out: Path, chunk: int, devices: int) -> int:
     :func:`chunk_size` picks now (a sample's results are the same whatever the chunking),
     so a run interrupted under other chunk settings continues where it stopped."""
     try:
-        old = json.loads((out / "manifest.json").read_text())["chunk"]
-    except (OSError, ValueError, KeyError, TypeError):
+        old = io.read_manifest(out)["chunk"]
+    except (ConfigError, OSError, ValueError, KeyError, TypeError):  # no run there yet
         return chunk
     return old if type(old) is int and old >= devices and old % devices == 0 else chunk
 
