@@ -100,18 +100,18 @@ def region_stats(text: str, fused: bool, batch: int) -> dict:
 
 
 def site_ops(text: str, fused: bool, batch: int) -> dict:
-    """Arithmetic on batch vectors per (region, source site) in one dumped module: the
-    site is the ``SITE=`` scope of :func:`_attribute_helpers` where there is one, else the
-    equation's own innermost stack frame."""
+    """Arithmetic on batch vectors per (region, source site) in one dumped module, counted as
+    :func:`pieces.arith` counts (the folded one's divisions left out): the site is the
+    ``SITE=`` scope of :func:`_attribute_helpers` where there is one, else the equation's
+    own innermost stack frame."""
     import pieces
 
     comps = pieces.computations(text)
     frames = _stack_frames(text)
     out: dict = {}
     for name, c in _region_computations(comps, fused):
-        for line in comps[c]:
-            m = re.match(r"\s*(?:ROOT )?%[\w.\-]+ = (\S+) ([a-z][\w-]*)\(", line)
-            if not m or m.group(2) not in pieces.ARITH or not _batch_vector(m.group(1), batch):
+        for line in pieces.arith_lines(comps[c]):  # as the region totals count them
+            if not _batch_vector(line.split("=", 1)[1].split()[0], batch):
                 continue
             site = re.search(r'SITE=([^/"]+)', line)
             frame = re.search(r"stack_frame_id=(\d+)", line)

@@ -59,19 +59,24 @@ def arith(lines) -> int:
     call, not once per sample, and is not counted; nor is a division by the broadcast
     bitcast of an integer scalar, ``materialize``'s division by the region's folded one
     (``_linalg._folded_one``), which LLVM removes (no instruction is emitted)."""
+    return len(arith_lines(lines))
+
+
+def arith_lines(lines) -> list:
+    """The instruction lines :func:`arith` counts."""
     defs = {}
     for line in lines:
         m = re.match(r"\s*(?:ROOT )?%([\w.\-]+) = (\S+) ([a-z][\w-]*)\((.*?)\)", line)
         if m:
-            defs[m.group(1)] = (m.group(2), m.group(3), m.group(4))
-    n = 0
-    for shape, op, args in defs.values():
+            defs[m.group(1)] = (m.group(2), m.group(3), m.group(4), line)
+    out = []
+    for shape, op, args, line in defs.values():
         if op not in ARITH or re.match(r"\w+\[\]", shape):
             continue
         if op == "divide" and _by_folded_one(defs, args):
             continue
-        n += 1
-    return n
+        out.append(line)
+    return out
 
 
 def _by_folded_one(defs, args) -> bool:
