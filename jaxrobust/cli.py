@@ -169,7 +169,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "zero-order-hold loop stable (period x the robust term's rate < 1.8; "
                         "the gains (51) ask for ~4 kHz). Default: no such constraint")
     s.add_argument("--no-grad-diagnostic", action="store_true",
-                   help="skip the gradient-norm-vs-horizon diagnostic (one more compile)")
+                   help="skip the gradient-norm-vs-horizon diagnostic (two more runs of the "
+                        "tuner's gradient program)")
     s.add_argument("--no-progress", action="store_true")
     return p
 
@@ -583,7 +584,7 @@ def cmd_tune(args) -> int:
     conf = _resolve(args)
     test_size = max(args.batch, 16)
     dim = tune.tuned_count(conf["gains"])  # the gradient's forward-mode lanes per sample
-    check_memory(args, conf, traces="none", trace_every=conf["simulation"]["trace_every"],
+    check_memory(args, conf, traces="scalars", trace_every=conf["simulation"]["trace_every"],
                  batch=args.batch * dim, what=f"a training batch of {args.batch} x {dim} "
                  "tuned gains")
     _mc_memory(args, conf, test_size, test_size)
@@ -613,11 +614,11 @@ def cmd_tune(args) -> int:
     mc_s = time.perf_counter() - t_mc
     diag = None
     if not args.no_grad_diagnostic:
-        print("gradient norm vs horizon (forward-mode sensitivities, one more compile) ...",
-              flush=True)
+        print("gradient norm vs horizon (the tuner's gradient program on its training batch) "
+              "...", flush=True)
         t_d = time.perf_counter()
         diag = tune.gradient_vs_horizon(scn, spec, {"before": scn.gains, "after": res.gains},
-                                        seed=args.seed)
+                                        seed=args.seed, size=args.batch, obj=obj)
         diag["wall_s"] = time.perf_counter() - t_d
     summary = report.write_tune(out, scn, res, rs_gains, ev, mc, diag,
                                 {"wall_s": wall, "test_monte_carlo_s": mc_s})

@@ -274,7 +274,8 @@ def over_samples(fn, mesh=None):
 
 def _sample_cost(scn: Scenario, obj: Objective, cfg: ro.RolloutConfig):
     """``per_sample(gains, plant, dist, init, key) -> (J_i, metrics, status)``: one
-    sample's rollout and its tuning cost."""
+    sample's rollout and its tuning cost (and its traces, after ``status``, where ``cfg``
+    keeps any)."""
     n = scn.model.dof
     duration = cfg.n_steps * cfg.dt
 
@@ -285,8 +286,10 @@ def _sample_cost(scn: Scenario, obj: Objective, cfg: ro.RolloutConfig):
         plant = ro.with_geometry(plant, scn.model)
         res = ro.rollout(plant, scn.model, gains, scn.trajectory, dist, init, cfg,
                          scn.controller, key=key, noise=scn.noise, obstacles=scn.obstacles)
-        return (sample_costs(res.metrics, res.status, obj, duration, n, cfg.stop_mask),
-                res.metrics, res.status)
+        J = sample_costs(res.metrics, res.status, obj, duration, n, cfg.stop_mask)
+        if cfg.traces == "none":
+            return J, res.metrics, res.status
+        return J, res.metrics, res.status, res.traces
 
     return per_sample
 
@@ -311,8 +314,8 @@ def loss_function(scn: Scenario, base: ctl.Gains, mask: Params, obj: Objective,
 
     def loss(p: Params, batch: Batch):
         gains = to_gains(p, base, mask)
-        J, m, status = samples(gains, batch.plants, batch.disturbances, batch.inits,
-                               batch.keys)
+        J, m, status, *_ = samples(gains, batch.plants, batch.disturbances, batch.inits,
+                                   batch.keys)
         return aggregate(J, obj) + penalty(p), (J, m, status)
 
     return loss
@@ -381,34 +384,55 @@ def along_basis(coef, basis: Params) -> Params:
     return jax.tree_util.tree_map(one, basis)
 
 
+class Horizon(NamedTuple):
+    """The tuning cost's integral part over ``[0, h]`` at every trace time ``h`` of a
+    gradient program's rollouts, and its derivative: ``h`` (K,), ``cost`` (B, K) per
+    sample, ``grad`` the batch mean's derivative w.r.t. the log-gains (a ``Params`` whose
+    leaves have ``K`` appended to their shape; frozen entries exactly 0)."""
+    h: jax.Array
+    cost: jax.Array
+    grad: Params
+
+
 def gradient_function(scn: Scenario, mask: Params, obj: Objective, cfg: ro.RolloutConfig,
                       mesh=None):
-    """``(p, base, batch) -> ((loss, (J, metrics, status)), grad)``: the loss of
+    """``(p, base, batch) -> ((loss, (J, metrics, status, horizon)), grad)``: the loss of
     :func:`loss_function` and its gradient w.r.t. the tuned entries of ``p`` (``mask``;
     frozen entries get exactly 0), by forward mode with one lane per (sample, tuned
     entry) (:func:`sensitivities`). The gradient is ``sum_i dL/dJ_i dJ_i/dp`` (the
     aggregate's own gradient, mean or CVaR, w.r.t. the per-sample costs) plus the
     stiffness penalty's. Equal to the reverse-mode gradient it replaced to 1e-16, at the
-    same run time and half the compile (``benchmarks/RESULTS.md``, session 11)."""
+    same run time and half the compile (``benchmarks/RESULTS.md``, session 11).
+
+    ``horizon`` (:class:`Horizon`): the cost of every horizon up to the rollout's and its
+    gradient, from the same lanes (the rollouts keep their scalar traces; their rows cost
+    nothing measurable, session 33), so that :func:`gradient_vs_horizon` runs this
+    program instead of compiling one of its own."""
     basis = tangent_basis(mask)
     if int(jax.tree_util.tree_leaves(basis)[0].shape[0]) == 0:
         raise ConfigError("freeze: every gain is frozen; nothing to tune")
+    if cfg.traces == "none":
+        cfg = dataclasses.replace(cfg, traces="scalars")
     cost = _sample_cost(scn, obj, cfg)
 
     def per_sample(p, base, plant, dist, init, key):
-        J, m, status = cost(to_gains(p, base, mask), plant, dist, init, key)
-        return J, (m, status)
+        J, m, status, tr = cost(to_gains(p, base, mask), plant, dist, init, key)
+        h = tr["t"] + cfg.dt
+        J_h = integral_cost(tr["cost_p"], tr["cost_o"], tr["cost_tau"], h, obj,
+                            scn.model.dof)
+        return (J, J_h), (m, status, h)
 
     run = sensitivities(per_sample, basis, mesh)
 
     def value_and_grad(p: Params, base: ctl.Gains, batch: Batch):
-        J, dJ, (m, status) = run(p, base, batch.plants, batch.disturbances, batch.inits,
-                                 batch.keys)
+        (J, J_h), (dJ, dJ_h), (m, status, h) = run(p, base, batch.plants, batch.disturbances,
+                                                   batch.inits, batch.keys)
         agg, w = jax.value_and_grad(lambda J_: aggregate(J_, obj))(J)
         pen, g_pen = jax.value_and_grad(_penalty_function(scn, base, mask, obj, cfg.dt))(p)
         g = along_basis(w @ dJ, basis)  # w @ dJ: the loss' derivative along each tangent
         g = jax.tree_util.tree_map(lambda a, b, mk: (a + b) * mk, g, g_pen, mask)
-        return (agg + pen, (J, m, status)), g
+        horizon = Horizon(h[0], J_h, along_basis(jnp.mean(dJ_h, axis=0), basis))
+        return (agg + pen, (J, m, status, horizon)), g
 
     return value_and_grad
 
@@ -548,58 +572,41 @@ def batch_mesh(size: int):
     return Mesh(np.asarray(devices[:d]), ("samples",))
 
 
-def horizon_cost_function(scn: Scenario, *, obj: Objective = Objective()):
-    """``per_sample(p, base, mask, plant, dist, init, key) -> (J(h) (K,), h (K,))``: the
-    integral part of the tuning cost (:func:`integral_cost`: tracking + torque) of one
-    sample over ``[0, h]`` for every trace time ``h`` of the scenario's rollout; ``p`` in
-    log space over the gains ``base``."""
-    cfg = dataclasses.replace(scn.rollout, traces="scalars", checkpoint=False)
-    n = scn.model.dof
-
-    def per_sample(p, base, mask, plant, dist, init, key):
-        res = ro.rollout(plant, scn.model, to_gains(p, base, mask), scn.trajectory, dist,
-                         init, cfg, scn.controller, key=key, noise=scn.noise,
-                         obstacles=scn.obstacles)
-        tr = res.traces
-        h = tr["t"] + cfg.dt
-        return integral_cost(tr["cost_p"], tr["cost_o"], tr["cost_tau"], h, obj, n), h
-
-    return per_sample
+def training_config(scn: Scenario) -> ro.RolloutConfig:
+    """The rollout config of the tuner's programs: the scenario's, no traces kept (the
+    gradient program keeps the scalar ones it reads: :func:`gradient_function`)."""
+    return dataclasses.replace(scn.rollout, traces="none")
 
 
 def gradient_vs_horizon(scn: Scenario, spec: perturb.Spec, gains: dict, *, seed: int = 0,
-                        size: int = 2, freeze=DEFAULT_FROZEN,
+                        size: int = 16, freeze=DEFAULT_FROZEN,
                         obj: Objective = Objective()) -> dict:
     """The norm of ``d J(h) / d log-gains`` against the horizon ``h`` for every trace time
-    at once (forward-mode sensitivities of :func:`horizon_cost_function`, averaged over
-    ``size`` samples of the draws of ``seed``), for each set of ``gains`` (``{label:
-    Gains}``; one compile for all of them).
+    at once, averaged over ``size`` samples of the draws of ``seed``, for each set of
+    ``gains`` (``{label: Gains}``). ``J(h)`` is the integral part of the tuning cost
+    (:func:`integral_cost`: tracking + torque) over ``[0, h]``.
+
+    It runs the tuner's own gradient program (:func:`program`, whose
+    :class:`Horizon` holds these; forward mode), so with the tuner's batch size, seed and
+    ``freeze`` (``jaxrobust tune`` passes them) it compiles nothing: the diagnostic took
+    69 s of the command's 135 s as a program of its own (session 33).
 
     Through a stable closed loop it should level off as ``h`` grows; if it grows without
     bound, tune on shorter (truncated) windows. Per label: ``horizon_s``, ``cost``,
     ``grad_norm`` and ``grad`` (``{field: (*field shape, K)}``)."""
     mask = masks(scn.gains, freeze)
-    basis = tangent_basis(mask)
-    one = horizon_cost_function(scn, obj=obj)
-    per_sample = lambda p, base, *sample: one(p, base, mask, *sample)
-    run_lanes = sensitivities(per_sample, basis, batch_mesh(size))
     b = make_batch(scn, spec, seed, size)
-
-    @jax.jit
-    def run(p, base):
-        J, dJ, h = run_lanes(p, base, b.plants, b.disturbances, b.inits, b.keys)
-        jac = along_basis(jnp.mean(dJ, axis=0), basis)  # leaves (*leaf, K)
-        sq = sum(jnp.sum(x**2, axis=tuple(range(x.ndim - 1)))
-                 for x in jax.tree_util.tree_leaves(jac))
-        return h[0], jnp.mean(J, axis=0), jnp.sqrt(sq), jac
-
+    grad = program("gradient", scn, obj, training_config(scn), b, mask)
     outp = {"samples": size, "seed": seed}
     for label, gl in gains.items():
         # log space about gl itself, so that the frozen entries are gl's
-        h, value, gnorm, jac = run(from_gains(gl), gl)
-        outp[label] = {"horizon_s": np.asarray(h).tolist(), "cost": np.asarray(value).tolist(),
-                       "grad_norm": np.asarray(gnorm).tolist(),
-                       "grad": {k: np.asarray(getattr(jac, k)).tolist() for k in FIELDS}}
+        (_, (_, _, _, hz)), _ = grad(from_gains(gl), gl, mask, b)
+        sq = sum(np.sum(np.asarray(x) ** 2, axis=tuple(range(np.ndim(x) - 1)))
+                 for x in jax.tree_util.tree_leaves(hz.grad))
+        outp[label] = {"horizon_s": np.asarray(hz.h).tolist(),
+                       "cost": np.mean(np.asarray(hz.cost), axis=0).tolist(),
+                       "grad_norm": np.sqrt(sq).tolist(),
+                       "grad": {k: np.asarray(getattr(hz.grad, k)).tolist() for k in FIELDS}}
     return outp
 
 
@@ -628,7 +635,7 @@ def tune(scn: Scenario, spec: perturb.Spec, *, iterations: int = 5, batch: int =
     (``benchmarks/RESULTS.md``, session 13)."""
     if iterations < 1 or batch < 1:
         raise ConfigError("iterations and batch must be integers >= 1")
-    cfg = dataclasses.replace(scn.rollout, traces="none")
+    cfg = training_config(scn)
     base = scn.gains
     mask = masks(base, freeze)
     train = make_batch(scn, spec, seed, batch)
@@ -720,7 +727,7 @@ def random_search(scn: Scenario, spec: perturb.Spec, rollouts: int, *, batch: in
                   obj: Objective = Objective()) -> tuple[ctl.Gains, list]:
     """Gradient-free baseline: ``(1 + 1)``-style random search in log space on the same
     training batch, ``rollouts`` rollouts in all (``rollouts // batch`` candidates)."""
-    cfg = dataclasses.replace(scn.rollout, traces="none")
+    cfg = training_config(scn)
     base = scn.gains
     mask = masks(base, freeze)
     train = make_batch(scn, spec, seed, batch)
@@ -748,7 +755,7 @@ def random_search(scn: Scenario, spec: perturb.Spec, rollouts: int, *, batch: in
 def evaluate(scn: Scenario, spec: perturb.Spec, gains: ctl.Gains, seed: int, size: int,
              obj: Objective = Objective()) -> dict:
     """Mean cost and metrics of ``gains`` on a batch (the held-out test batch)."""
-    cfg = dataclasses.replace(scn.rollout, traces="none")
+    cfg = training_config(scn)
     base = gains
     mask = masks(gains, FIELDS)  # everything frozen: evaluate ``gains`` as they are
     b = make_batch(scn, spec, seed, size)

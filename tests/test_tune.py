@@ -64,7 +64,7 @@ def test_gradient_matches_central_finite_differences(setup, lanes_grad):
     p = tune.from_gains(scn.gains)
     prog = _program("loss", scn, batch)
     f = lambda p: prog(p, scn.gains, mask, batch)[0]
-    (value, (J, _, status)), g = lanes_grad
+    (value, (J, _, status, _)), g = lanes_grad
     # The gradient program's loss and per-sample costs are the loss program's.
     v0, (J0, _, status0) = prog(p, scn.gains, mask, batch)
     assert float(value) == pytest.approx(float(v0), rel=1e-13)
@@ -124,26 +124,28 @@ def test_sensitivities_lanes_equal_the_jacobian_of_each_sample():
         assert float(got.rho[1, 0]) == 0.0 and float(jnp.abs(got.k).sum()) == 0.0
 
 
-def test_gradient_vs_horizon_matches_finite_differences(setup):
+def test_gradient_vs_horizon_matches_finite_differences(setup, lanes_grad):
     # The diagnostic's forward-mode d J(h) / d log K_p1 at every horizon h against central
-    # differences of J(h) itself, which the same program returns at the shifted gains (one
-    # compile for all three). Only K_p is tuned here (3 tangents, not 14: the program runs
-    # one jvp per tuned entry, one after another).
-    scn, spec, _, _, _ = setup
-    freeze = ("K_o", "K_q", "rho", "eps", "k", "weights")
+    # differences of J(h) itself, which the same program returns at the shifted gains. The
+    # program is the tuner's gradient program of the tests above (the same scenario, mask
+    # and batch): the diagnostic compiles nothing of its own.
+    scn, spec, mask, _, _ = setup
+    before = set(tune._PROGRAMS)
     h = 1e-5
     K_p = scn.gains.K_p
     shifted = lambda s: dataclasses.replace(scn.gains, K_p=K_p.at[0].multiply(np.exp(s * h)))
     diag = tune.gradient_vs_horizon(scn, spec, {"paper": scn.gains, "up": shifted(1),
-                                                "dn": shifted(-1)}, size=1, freeze=freeze)
+                                                "dn": shifted(-1)}, size=2)
+    assert set(tune._PROGRAMS) == before
     d = diag["paper"]
     fd = (np.asarray(diag["up"]["cost"]) - np.asarray(diag["dn"]["cost"])) / (2 * h)
     ad = np.asarray(d["grad"]["K_p"])[0]
     np.testing.assert_allclose(ad, fd, rtol=2e-4, atol=1e-8 * np.max(np.abs(fd)))
     assert np.all(np.abs(fd[len(fd) // 2:]) > 0)
     assert np.all(np.asarray(d["grad_norm"]) >= np.abs(ad) * (1 - 1e-12))
-    for k in freeze:  # frozen entries: exactly 0 (no tangent)
-        assert not np.any(np.asarray(d["grad"][k])), k
+    for k in tune.FIELDS:  # frozen entries: exactly 0 (no tangent)
+        frozen = np.asarray(getattr(mask, k)) == 0
+        assert not np.any(np.asarray(d["grad"][k])[frozen]), k
     assert len(d["horizon_s"]) == scn.rollout.n_trace and d["horizon_s"][-1] <= 0.1 + 1e-12
 
 
