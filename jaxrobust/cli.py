@@ -627,8 +627,9 @@ def cmd_tune(args) -> int:
           f"{before['tracking_cost_mean']:.3g} -> {after['tracking_cost_mean']:.3g} "
           f"({summary['improvement_tracking_cost']:.2f}x), "
           f"peak torque {before['tau_peak_max_Nm']:.3g} -> {after['tau_peak_max_Nm']:.3g} N m, "
-          f"stopped {after['stopped']}; random search at equal rollouts: "
-          f"{baseline['tracking_cost_mean']:.3g}")
+          f"stopped {after['stopped']}; loss {before['loss']:.3g} -> {after['loss']:.3g}; "
+          f"random search at equal rollouts: tracking cost "
+          f"{baseline['tracking_cost_mean']:.3g}, loss {baseline['loss']:.3g}")
     for k, r in mc.items():
         print(f"test Monte Carlo, {k} tuning: median sup||z|| after T_s {r['z_sup_median']:.3g} "
               f"(Theorem 1 bound {r['bound_at_Ts_median']:.3g}, inside {r['inside_bound']:.0%}), "

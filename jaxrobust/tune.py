@@ -40,7 +40,8 @@ The paper tuned (51) by hand. :func:`tune` makes that a repeatable optimisation:
   its chunks. Early stopping on the validation batch; the final report is on the
   held-out test batch.
 * A gradient-free baseline at the same number of rollouts (:func:`random_search`,
-  log-normal perturbations of the best point) on the same batches.
+  log-normal perturbations of the best point, projected as the tuner's steps are) on the
+  same batches.
 """
 
 from __future__ import annotations
@@ -722,29 +723,43 @@ def _bar_update(bar, it, train, val):
         bar.update(1)
 
 
+def random_candidate(key, p: Params, base: ctl.Gains, mask: Params, lam_min, limit,
+                     sigma: float = 0.3) -> Params:
+    """:func:`random_search`'s proposal from ``p``: each tuned log-gain moved by
+    ``sigma`` times a standard normal draw of ``key``, then :func:`project` ed inside the
+    stiffness region as the tuner's steps are. Without the projection half of the
+    proposals at the gains (51) (which sit 3 % inside the region) fell outside it and lost
+    to the stiffness penalty alone: losses 6.6-281 against 0.135 at (51), where their
+    projections gave 0.093-0.18 (session 33)."""
+    leaves, tdef = jax.tree_util.tree_flatten(p)
+    ks = jax.random.split(key, len(leaves))
+    cand = jax.tree_util.tree_unflatten(tdef, [
+        x + sigma * m * jax.random.normal(k, x.shape, x.dtype)
+        for x, m, k in zip(leaves, jax.tree_util.tree_leaves(mask), ks, strict=True)])
+    return project(cand, base, mask, lam_min, limit)
+
+
 def random_search(scn: Scenario, spec: perturb.Spec, rollouts: int, *, batch: int = 16,
                   seed: int = 0, sigma: float = 0.3, freeze=DEFAULT_FROZEN,
                   obj: Objective = Objective()) -> tuple[ctl.Gains, list]:
     """Gradient-free baseline: ``(1 + 1)``-style random search in log space on the same
-    training batch, ``rollouts`` rollouts in all (``rollouts // batch`` candidates)."""
+    training batch, ``rollouts`` rollouts in all (``rollouts // batch`` candidates), each
+    candidate inside the stiffness region the tuner keeps to (:func:`random_candidate`)."""
     cfg = training_config(scn)
     base = scn.gains
     mask = masks(base, freeze)
     train = make_batch(scn, spec, seed, batch)
     prog = program("loss", scn, obj, cfg, train)
     loss = lambda p, b: prog(p, base, mask, b)[0]
+    lam_min, limit = min_inertia(scn), rate_limit(cfg.dt, obj)
+    propose = jax.jit(lambda k, p: random_candidate(k, p, base, mask, lam_min, limit, sigma))
     p = from_gains(base)
     best = float(loss(p, train))
     hist = [best]
     key = jax.random.PRNGKey(seed + 17)
     for _ in range(max(0, rollouts // batch - 1)):
         key, sub = jax.random.split(key)
-        leaves, tdef = jax.tree_util.tree_flatten(p)
-        ks = jax.random.split(sub, len(leaves))
-        mleaves = jax.tree_util.tree_leaves(mask)
-        cand = jax.tree_util.tree_unflatten(tdef, [
-            x + sigma * m * jax.random.normal(k, x.shape, x.dtype)
-            for x, m, k in zip(leaves, mleaves, ks, strict=True)])
+        cand = propose(sub, p)
         v = float(loss(cand, train))
         if np.isfinite(v) and v < best:
             best, p = v, cand

@@ -341,6 +341,34 @@ def test_stiffness_penalty_zero_inside_rk4_region_and_pushes_rho_down():
     assert float(g) < 0  # descent raises eps (the robust gain rho^2 / eps falls)
 
 
+def test_random_candidates_stay_in_the_stiffness_region():
+    # The baseline's proposals from the gains (51) (3 % inside the region at dt 2.5e-4):
+    # each inside the region the tuner keeps to, and where the log-normal draw itself is
+    # inside, that draw unchanged; about half of the draws lie outside.
+    scn = S.load()
+    base, mask = scn.gains, tune.masks(scn.gains)
+    lam, limit = stiffness.min_inertia(scn), tune.rate_limit(scn.rollout.dt, tune.Objective())
+    p = tune.from_gains(base)
+    keys = jax.random.split(jax.random.PRNGKey(3), 256)
+
+    def one(key):
+        c = tune.random_candidate(key, p, base, mask, lam, limit)
+        raw = tune.random_candidate(key, p, base, mask, lam, jnp.inf)
+        rate = lambda q: stiffness.robust_rate(tune.to_gains(q, base, mask), lam)
+        return c, raw, rate(c), rate(raw)
+
+    c, raw, rate, rate_raw = jax.jit(jax.vmap(one))(keys)
+    assert np.all(np.asarray(rate) <= limit * (1 + 1e-9))
+    inside = np.asarray(rate_raw) <= limit
+    assert 0.2 < inside.mean() < 0.8, inside.mean()
+    for f in tune.FIELDS:
+        a, b = np.asarray(getattr(c, f)), np.asarray(getattr(raw, f))
+        np.testing.assert_array_equal(a[inside], b[inside], err_msg=f)
+        m = np.asarray(getattr(mask, f)) == 0  # frozen entries: never moved
+        np.testing.assert_array_equal(a[:, m], np.broadcast_to(np.asarray(getattr(p, f))[m],
+                                                               a[:, m].shape), err_msg=f)
+
+
 def test_random_search_baseline_and_evaluate_run(setup):
     # The gradient-free baseline builds its loss inside a jit (constants must stay
     # constants there), keeps the best point, and its gains evaluate on another batch.
