@@ -103,13 +103,13 @@ def cholesky(A):
         s = A[j][j]
         for k in range(j):
             s = s - L[j][k] * L[j][k]
-        d = jnp.sqrt(s)
+        d = cotangent_barrier(jnp.sqrt(s))
         L[j][j] = d
         for i in range(j + 1, n):
             s = A[i][j]
             for k in range(j):
                 s = s - L[i][k] * L[j][k]
-            L[i][j] = s / d
+            L[i][j] = cotangent_barrier(s / d)
     return L
 
 
@@ -122,13 +122,13 @@ def cho_solve_list(L, b):
         s = b[i]
         for k in range(i):
             s = s - L[i][k] * y[k]
-        y[i] = s / L[i][i]
+        y[i] = cotangent_barrier(s / L[i][i])
     x = [None] * n
     for i in reversed(range(n)):
         s = y[i]
         for k in range(i + 1, n):
             s = s - L[k][i] * x[k]
-        x[i] = s / L[i][i]
+        x[i] = cotangent_barrier(s / L[i][i])
     return x
 
 
@@ -259,6 +259,54 @@ def _register_cotangent_tag():
 
 
 _register_cotangent_tag()
+
+
+# The identity, whose transpose keeps the cotangent in memory: the cotangent divided by a
+# one that LLVM folds (:func:`_folded_one` of the cotangent's own bits, so exactly the
+# cotangent), a division that XLA's fusion never copies into its consumers (see
+# :func:`cotangent_barrier`).
+_cotangent_barrier_p = jax.extend.core.Primitive("cotangent_barrier")
+_cotangent_barrier_p.def_impl(lambda x: x)
+_cotangent_barrier_p.def_abstract_eval(lambda aval: aval)
+
+
+def _cotangent_barrier_transpose(ct, _):
+    from jax._src import ad_util
+
+    if type(ct) is ad_util.Zero or np.dtype(ct.dtype) not in _ONE_BITS:
+        return (ct,)
+    return (jax.lax.div(ct, _folded_one(ct)),)
+
+
+def _register_cotangent_barrier():
+    from jax._src.interpreters import ad, batching, mlir
+
+    batching.defvectorized(_cotangent_barrier_p)
+    ad.deflinear2(_cotangent_barrier_p, _cotangent_barrier_transpose)
+    mlir.register_lowering(_cotangent_barrier_p, lambda ctx, x: [x])
+
+
+_register_cotangent_barrier()
+
+
+def cotangent_barrier(x):
+    """``x`` itself, but in reverse mode XLA:CPU computes its cotangent once and keeps it in
+    memory, as :func:`materialize` keeps a value. The forward pass and forward mode see
+    the identity (it lowers to nothing: the Monte Carlo and the tuner's programs are
+    unchanged); the transpose divides the cotangent by a one rebuilt from its own bits,
+    which LLVM folds and XLA's fusion does not see through (:func:`_folded_one`), so the
+    cotangent is exactly the same number and is computed once.
+
+    Where a value feeds many later ones, as a Cholesky factor's entries and a triangular
+    solve's unknowns do, its cotangent is a sum over all of them, and XLA:CPU copied those
+    cheap sums into every consumer: the transposed law's factor-and-solve 4.1x its
+    arithmetic before fusion, the plant's mass solve 3.5x. With these barriers (in
+    :func:`cholesky` and :func:`cho_solve_list`) the reverse-mode tuning gradient ran
+    1.14x (batch 16) and 1.27x (batch 128) faster, the gradients bit for bit the same
+    (``benchmarks/RESULTS.md``, session 33)."""
+    if _differentiable(x):
+        return _cotangent_barrier_p.bind(x)
+    return x
 
 
 def small_call(f, *, reverse: bool = False, name: str = "region"):

@@ -158,6 +158,61 @@ def test_materialize_in_a_small_call_keeps_the_barrier_and_emits_no_division(dty
                                d(jax.vmap(region_of)), rtol=8 * float(jnp.finfo(dtype).eps))
 
 
+def test_cotangent_barrier_is_the_identity_and_keeps_its_cotangent_a_division(tmp_path):
+    """``cotangent_barrier`` is the identity bit for bit in the forward pass, in forward
+    mode and in reverse mode (zeros' signs, infinities, NaN as values, tangents and
+    cotangents), lowers to nothing (the program is the one without it), and in reverse
+    mode leaves a division in the compiled program, one that a small call's LLVM code
+    folds away. Through the unrolled Cholesky solve, which holds it, the reverse-mode
+    derivative is LAPACK's solve's."""
+    x = jnp.asarray([1.5, -0.0, 0.0, np.inf, -np.inf, np.nan, 2.3e-308, -3e300])
+    bits = lambda a: np.asarray(a).view(np.int64)
+    bar = jax.vmap(la.cotangent_barrier)
+    np.testing.assert_array_equal(bits(jax.jit(bar)(x)), bits(x))
+    _, t = jax.jvp(bar, (jnp.ones_like(x),), (x,))
+    np.testing.assert_array_equal(bits(t), bits(x))
+    _, back = jax.vjp(jax.jit(bar), jnp.ones_like(x))
+    np.testing.assert_array_equal(bits(back(x)[0]), bits(x))
+    f = lambda v: jnp.sin(v) * v
+    plain = jax.jit(jax.vmap(f)).lower(x).as_text()
+    assert jax.jit(jax.vmap(lambda v: f(la.cotangent_barrier(v)))).lower(x).as_text() == plain
+    assert jax.jit(jax.vmap(lambda v: jax.jvp(lambda u: f(la.cotangent_barrier(u)), (v,),
+                                              (v,)))).lower(x).as_text() == jax.jit(
+        jax.vmap(lambda v: jax.jvp(f, (v,), (v,)))).lower(x).as_text()
+    g = lambda h: jax.jit(jax.grad(lambda v: jnp.sum(jax.vmap(h)(v)))).lower(x).compile()
+    assert " divide(" not in g(lambda v: jnp.cos(v) * v).as_text()
+    assert " divide(" in g(lambda v: jnp.cos(la.cotangent_barrier(v)) * v).as_text()
+
+    def region(v):
+        w = la.cotangent_barrier(jnp.sin(v) * v)
+        return w * w + jnp.cos(w)
+
+    def kept(v):
+        with la.runtime_unit(la.unit_of(v[0])):
+            return jax.vmap(lambda u: la.small_call(lambda: region(u), name="kept_ct"))(v)
+
+    c = jax.jit(jax.grad(lambda v: jnp.sum(kept(v)))).lower(x).compile(
+        compiler_options={"xla_dump_to": str(tmp_path)})
+    ir = [p for p in tmp_path.iterdir()
+          if "kept_ct" in p.name and p.name.endswith("ir-with-opt.ll")]
+    assert ir, sorted(p.name for p in tmp_path.iterdir())
+    assert not any(re.search(r"\bfdiv\b", p.read_text()) for p in ir)
+    np.testing.assert_array_equal(
+        bits(c(x)), bits(jax.grad(lambda u: jnp.sum(jax.vmap(region)(u)))(x)))
+    rng = np.random.default_rng(3)
+    B = rng.standard_normal((6, 6))
+    A = jnp.asarray(B @ B.T + 6 * np.eye(6))
+    b = jnp.asarray(rng.standard_normal(6))
+    w = jnp.asarray(rng.standard_normal(6))
+    ours = jax.grad(lambda A, b: w @ jnp.stack(la.cho_solve_list(la.cholesky(A), list(b))),
+                    argnums=(0, 1))(A, b)
+    # The factor reads the lower triangle only: LAPACK's solve of the matrix it stands for.
+    ref = jax.grad(lambda A, b: w @ jnp.linalg.solve(jnp.tril(A) + jnp.tril(A, -1).T, b),
+                   argnums=(0, 1))(A, b)
+    for got, want in zip(ours, ref, strict=True):
+        np.testing.assert_allclose(got, want, rtol=1e-11, atol=1e-14)
+
+
 def test_small_call_tags_a_region_once_and_leaves_out_what_its_emitter_lacks():
     """``small_call`` returns ``f()`` (bit for bit, derivatives too) as one call tagged
     ``xla_cpu_small_call`` and kept from inlining, traced once; nothing inside the region
