@@ -228,65 +228,50 @@ def _differentiable(x) -> bool:
     return isinstance(x, jax.core.Tracer) and jnp.issubdtype(x.dtype, jnp.inexact)
 
 
+def _linear_identity(name: str, transpose):
+    """A primitive that is the identity, lowers to nothing and batches elementwise, linear
+    with the transpose ``transpose(ct)`` of a cotangent that is not a symbolic zero (a
+    zero passes through)."""
+    from jax._src import ad_util
+    from jax._src.interpreters import ad, batching, mlir
+
+    p = jax.extend.core.Primitive(name)
+    p.def_impl(lambda x: x)
+    p.def_abstract_eval(lambda aval: aval)
+    batching.defvectorized(p)
+    ad.deflinear2(p, lambda ct, _: (ct if type(ct) is ad_util.Zero else transpose(ct),))
+    mlir.register_lowering(p, lambda ctx, x: [x])
+    return p
+
+
+def _tag_cotangent(ct):
+    from jax._src.xla_metadata import xla_metadata_value_p
+
+    return xla_metadata_value_p.bind(ct, xla_metadata_kvs=_SMALL_CALL)
+
+
 # The identity on an operand of a small call, whose transpose tags the op that computes
 # the operand's cotangent: in reverse mode, the region's transposed call. (The tag's own
 # transpose is the plain identity, so without this the backward pass of every region
 # compiled as one kernel per fused loop.)
-_cotangent_tag_p = jax.extend.core.Primitive("small_call_operand")
-_cotangent_tag_p.def_impl(lambda x: x)
-_cotangent_tag_p.def_abstract_eval(lambda aval: aval)
+_cotangent_tag_p = _linear_identity("small_call_operand", _tag_cotangent)
 
 
 def _cotangent_tagged(x):
     return _cotangent_tag_p.bind(x)
 
 
-def _cotangent_tag_transpose(ct, _):
-    from jax._src import ad_util
-    from jax._src.xla_metadata import xla_metadata_value_p
-
-    if type(ct) is ad_util.Zero:
-        return (ct,)
-    return (xla_metadata_value_p.bind(ct, xla_metadata_kvs=_SMALL_CALL),)
-
-
-def _register_cotangent_tag():
-    from jax._src.interpreters import ad, batching, mlir
-
-    batching.defvectorized(_cotangent_tag_p)
-    ad.deflinear2(_cotangent_tag_p, _cotangent_tag_transpose)
-    mlir.register_lowering(_cotangent_tag_p, lambda ctx, x: [x])
-
-
-_register_cotangent_tag()
+def _kept_cotangent(ct):
+    if np.dtype(ct.dtype) not in _ONE_BITS:
+        return ct
+    return jax.lax.div(ct, _folded_one(ct))
 
 
 # The identity, whose transpose keeps the cotangent in memory: the cotangent divided by a
 # one that LLVM folds (:func:`_folded_one` of the cotangent's own bits, so exactly the
 # cotangent), a division that XLA's fusion never copies into its consumers (see
 # :func:`cotangent_barrier`).
-_cotangent_barrier_p = jax.extend.core.Primitive("cotangent_barrier")
-_cotangent_barrier_p.def_impl(lambda x: x)
-_cotangent_barrier_p.def_abstract_eval(lambda aval: aval)
-
-
-def _cotangent_barrier_transpose(ct, _):
-    from jax._src import ad_util
-
-    if type(ct) is ad_util.Zero or np.dtype(ct.dtype) not in _ONE_BITS:
-        return (ct,)
-    return (jax.lax.div(ct, _folded_one(ct)),)
-
-
-def _register_cotangent_barrier():
-    from jax._src.interpreters import ad, batching, mlir
-
-    batching.defvectorized(_cotangent_barrier_p)
-    ad.deflinear2(_cotangent_barrier_p, _cotangent_barrier_transpose)
-    mlir.register_lowering(_cotangent_barrier_p, lambda ctx, x: [x])
-
-
-_register_cotangent_barrier()
+_cotangent_barrier_p = _linear_identity("cotangent_barrier", _kept_cotangent)
 
 
 def cotangent_barrier(x):

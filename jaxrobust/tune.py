@@ -274,9 +274,8 @@ def over_samples(fn, mesh=None):
 
 
 def _sample_cost(scn: Scenario, obj: Objective, cfg: ro.RolloutConfig):
-    """``per_sample(gains, plant, dist, init, key) -> (J_i, metrics, status)``: one
-    sample's rollout and its tuning cost (and its traces, after ``status``, where ``cfg``
-    keeps any)."""
+    """``per_sample(gains, plant, dist, init, key) -> (J_i, metrics, status, traces)``: one
+    sample's rollout, its tuning cost and the traces ``cfg`` keeps (``{}`` for none)."""
     n = scn.model.dof
     duration = cfg.n_steps * cfg.dt
 
@@ -287,10 +286,8 @@ def _sample_cost(scn: Scenario, obj: Objective, cfg: ro.RolloutConfig):
         plant = ro.with_geometry(plant, scn.model)
         res = ro.rollout(plant, scn.model, gains, scn.trajectory, dist, init, cfg,
                          scn.controller, key=key, noise=scn.noise, obstacles=scn.obstacles)
-        J = sample_costs(res.metrics, res.status, obj, duration, n, cfg.stop_mask)
-        if cfg.traces == "none":
-            return J, res.metrics, res.status
-        return J, res.metrics, res.status, res.traces
+        return (sample_costs(res.metrics, res.status, obj, duration, n, cfg.stop_mask),
+                res.metrics, res.status, res.traces)
 
     return per_sample
 
@@ -315,8 +312,8 @@ def loss_function(scn: Scenario, base: ctl.Gains, mask: Params, obj: Objective,
 
     def loss(p: Params, batch: Batch):
         gains = to_gains(p, base, mask)
-        J, m, status, *_ = samples(gains, batch.plants, batch.disturbances, batch.inits,
-                                   batch.keys)
+        J, m, status, _ = samples(gains, batch.plants, batch.disturbances, batch.inits,
+                                  batch.keys)
         return aggregate(J, obj) + penalty(p), (J, m, status)
 
     return loss
